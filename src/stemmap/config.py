@@ -1,0 +1,95 @@
+"""Every tunable with its default, unit and validation; loadable from TOML (``--config``).
+
+A TOML file holds any subset of the sections below, e.g.::
+
+    [measure]
+    breast_height_m = 1.3
+    [registration]
+    pair_tolerance_m = 0.10
+
+Defaults adapt to the data where a fixed number would not generalise: a value of ``0`` for a
+size marked "auto" means "derive from the point spacing of the cloud".
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import StemmapError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class TerrainConfig(_Section):
+    """Slope ground: grid minima, robust filtering, Delaunay surface (terrain.py)."""
+    cell_size_m: float = Field(0.0, ge=0, description="grid cell for ground minima, m (0 = auto from density)")
+    max_slope_deg: float = Field(50.0, gt=0, lt=90, description="steepest ground accepted between neighbouring cells, degrees")
+    outlier_m: float = Field(0.3, gt=0, description="a cell minimum this far off the local ground surface is rejected, m")
+
+
+class StemsConfig(_Section):
+    """Trunk detection (stems/detect.py)."""
+    min_dbh_cm: float = Field(7.0, ge=0, description="smallest stem diameter reported, cm")
+    max_dbh_cm: float = Field(150.0, gt=0, description="largest stem diameter accepted, cm")
+    slice_low_m: float = Field(1.0, ge=0, description="bottom of the detection slice above ground, m")
+    slice_high_m: float = Field(1.6, gt=0, description="top of the detection slice above ground, m")
+    cluster_distance_m: float = Field(0.0, ge=0, description="Euclidean clustering distance, m (0 = auto from density)")
+    min_points: int = Field(0, ge=0, description="fewest points of a stem in the slice (0 = auto from density)")
+    polar_bins_per_deg: float = Field(2.0, gt=0, description="station map: angular bins per degree of the (log R, θ) histogram")
+    polar_log_bin: float = Field(0.01, gt=0, description="station map: bin width in ln(R) of the (log R, θ) histogram")
+
+
+class MeasureConfig(_Section):
+    """Stem measurement (stems/measure.py)."""
+    breast_height_m: float = Field(1.3, gt=0, description="height of the DBH measurement above the local ground, m")
+    dbh_slice_m: float = Field(0.1, gt=0, description="half-thickness of the slice for the DBH circle fit, m")
+    outlier_sigma: float = Field(2.5, gt=0, description="circle-fit outlier rejection threshold, multiples of σ")
+    taper_step_m: float = Field(0.5, gt=0, description="vertical spacing of the diameters that define the taper, m")
+
+
+class RegisterConfig(_Section):
+    """Station registration (register/*)."""
+    pair_tolerance_m: float = Field(0.10, gt=0, description="two stem centres pair when closer than this, m")
+    congruence_tolerance_m: float = Field(0.15, gt=0, description="triangle side lengths agree within this, m")
+    triangles: int = Field(4000, gt=0, description="random triangle trials per station pair")
+    min_pairs: int = Field(4, ge=3, description="fewest paired stems for a consistent match")
+    icp_subset: int = Field(60, ge=10, description="current trunk points per ICP restart")
+    icp_restarts: int = Field(30, ge=1, description="ICP restarts from random subsets")
+    icp_heights_m: tuple[float, float] = Field((0.5, 2.5), description="trunk points between these heights above ground are used by ICP, m")
+    joint: bool = Field(True, description="adjust all stations jointly after the pairwise registration")
+
+
+class OutputConfig(_Section):
+    cloud_max_points: int = Field(0, ge=0, description="decimate cloud.laz to at most this many points (0 = keep all)")
+
+
+class Config(_Section):
+    terrain: TerrainConfig = TerrainConfig()
+    stems: StemsConfig = StemsConfig()
+    measure: MeasureConfig = MeasureConfig()
+    registration: RegisterConfig = RegisterConfig()
+    output: OutputConfig = OutputConfig()
+    seed: int = Field(0, description="random seed for RANSAC and ICP restarts")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Defaults, overridden by the TOML file at ``path`` (validated; errors name the file)."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StemmapError(f"{path}: config file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise StemmapError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise StemmapError(f"{path}: {where}: {first['msg']}") from None

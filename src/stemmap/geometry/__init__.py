@@ -1,0 +1,1 @@
+"""Geometric primitives: circle fits and rigid transforms."""

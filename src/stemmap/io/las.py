@@ -1,0 +1,92 @@
+"""LAS/LAZ 1.2–1.4 with laspy + lazrs, float64 coordinates relative to the header offset."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from ..cloud import Cloud
+from ..errors import InputError
+from .atomic import atomic_path
+
+#: standard dimensions kept as Cloud attributes when present and not all zero
+_KEEP = ("intensity", "classification", "return_number", "number_of_returns", "gps_time",
+         "point_source_id", "user_data")
+
+
+def read_las(path: str | Path) -> Cloud:
+    """Read a LAS or LAZ file; coordinates stay relative to the header offset."""
+    path = Path(path)
+    try:
+        las = laspy.read(str(path))
+    except Exception as exc:  # laspy raises several kinds for a corrupt file
+        raise InputError(path, f"not a readable LAS/LAZ file ({exc.__class__.__name__}: {exc})") from None
+    hdr = las.header
+    offset = np.asarray(hdr.offsets, dtype=np.float64)
+    scale = np.asarray(hdr.scales, dtype=np.float64)
+    xyz = np.empty((len(las.points), 3))
+    # integer counts times scale keep full float64 precision relative to the offset
+    xyz[:, 0] = np.asarray(las.X, dtype=np.float64) * scale[0]
+    xyz[:, 1] = np.asarray(las.Y, dtype=np.float64) * scale[1]
+    xyz[:, 2] = np.asarray(las.Z, dtype=np.float64) * scale[2]
+    attrs: dict[str, np.ndarray] = {}
+    names = set(las.point_format.dimension_names)
+    for k in _KEEP:
+        if k in names:
+            v = np.asarray(las[k])
+            if v.size and np.any(v != 0):
+                attrs[k] = v.copy()
+    for dim in las.point_format.extra_dimension_names:
+        attrs[dim] = np.asarray(las[dim]).copy()
+    crs = None
+    try:
+        c = hdr.parse_crs()
+        crs = c.to_wkt() if c is not None else None
+    except Exception:
+        crs = None
+    return Cloud(xyz, offset, attrs, crs, str(path))
+
+
+def _point_format(attrs: dict) -> int:
+    return 6 if "gps_time" in attrs else 6
+
+
+def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
+    """Write LAS 1.4 (LAZ when the name ends in .laz), point format 6, atomically.
+
+    Standard attributes (classification, intensity, gps_time, ...) go into their LAS fields,
+    any other attribute becomes an extra dimension of its dtype. The CRS, when known, is
+    written as WKT in the header.
+    """
+    path = Path(path)
+    hdr = laspy.LasHeader(point_format=_point_format(cloud.attrs), version="1.4")
+    absolute_min = cloud.xyz.min(axis=0) + cloud.offset if len(cloud) else cloud.offset
+    hdr.offsets = np.floor(absolute_min) if len(cloud) else cloud.offset
+    extent = np.ptp(cloud.xyz, axis=0).max() if len(cloud) else 0.0
+    s = scale
+    while extent / s > 2.0e9:  # keep integer counts in int32 range
+        s *= 10
+    hdr.scales = np.array([s, s, s])
+    std = set(laspy.PointFormat(hdr.point_format.id).dimension_names)
+    extra = [k for k in cloud.attrs if k not in std]
+    for k in extra:
+        hdr.add_extra_dim(laspy.ExtraBytesParams(name=k, type=np.asarray(cloud.attrs[k]).dtype))
+    if cloud.crs:
+        try:
+            import pyproj
+            hdr.add_crs(pyproj.CRS.from_user_input(cloud.crs))
+        except Exception:
+            pass
+    las = laspy.LasData(hdr)
+    rel = cloud.xyz + (cloud.offset - hdr.offsets)
+    las.X = np.round(rel[:, 0] / s).astype(np.int32)
+    las.Y = np.round(rel[:, 1] / s).astype(np.int32)
+    las.Z = np.round(rel[:, 2] / s).astype(np.int32)
+    for k, v in cloud.attrs.items():
+        if k in std:
+            las[k] = np.asarray(v).astype(las[k].dtype)
+        else:
+            las[k] = np.asarray(v)
+    with atomic_path(path) as tmp:
+        las.write(str(tmp), do_compress=path.suffix.lower() == ".laz")
