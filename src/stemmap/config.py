@@ -29,6 +29,7 @@ class TerrainConfig(_Section):
     cell_size_m: float = Field(0.0, ge=0, description="grid cell for ground minima, m (0 = auto from density)")
     max_slope_deg: float = Field(50.0, gt=0, lt=90, description="steepest ground accepted between neighbouring cells, degrees")
     outlier_m: float = Field(0.3, gt=0, description="a cell minimum this far off the local ground surface is rejected, m")
+    refine_band_m: float = Field(0.06, ge=0, description="ground vertices move to the mean of the returns within this band of the surface, m (0 = keep the minima)")
 
 
 class StemsConfig(_Section):

@@ -1,0 +1,238 @@
+"""Pipelines: compose the modules into the commands' work. The CLI only parses and calls these.
+
+inventory: read → (register the stations) → merge → ground → stems → measure → outputs.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .cloud import Cloud
+from .config import Config
+from .errors import NoTreesError, StemmapError
+from .inventory import Tree, diameter_classes, plot_figures, write_trees_csv
+from .io import read_cloud, write_cloud
+from .io.atomic import OutputDir, write_text
+from .progress import Steps
+from .terrain import GroundModel, fit_ground
+
+# classes written to cloud.laz (ASPRS: 2 ground, 3/4/5 low/medium/high vegetation; 64 = stem,
+# from the user-definable range of LAS 1.4)
+CLASS_GROUND, CLASS_LOW, CLASS_MEDIUM, CLASS_HIGH, CLASS_STEM = 2, 3, 4, 5, 64
+
+
+@dataclass
+class Plot:
+    """Optional plot crop: a circle (centre, radius in m) in the output frame."""
+    centre: tuple[float, float] | None = None
+    radius_m: float | None = None
+
+    def mask(self, cloud: Cloud) -> np.ndarray:
+        if self.radius_m is None:
+            return np.ones(len(cloud), bool)
+        xy = cloud.absolute[:, :2]
+        c = np.asarray(self.centre) if self.centre is not None else np.median(xy, axis=0)
+        return np.hypot(*(xy - c).T) <= self.radius_m
+
+
+@dataclass
+class Result:
+    trees: list[Tree]
+    summary: dict
+    written: list[Path] = field(default_factory=list)
+
+
+def read_stations(paths: list[Path], steps: Steps) -> list[Cloud]:
+    """Read every input file (each checked: exists, readable, non-empty, finite)."""
+    clouds = []
+    with steps.step(f"Reading {len(paths)} file(s)", total=len(paths)) as advance:
+        for p in paths:
+            clouds.append(read_cloud(p))
+            advance()
+    return clouds
+
+
+def to_frame(cloud: Cloud, T: np.ndarray, offset: np.ndarray) -> Cloud:
+    """Map a station's (absolute) coordinates by T into the output frame, relative to ``offset``."""
+    xyz = cloud.xyz @ T[:3, :3].T + (T[:3, :3] @ cloud.offset + T[:3, 3] - offset)
+    return Cloud(xyz, offset.copy(), dict(cloud.attrs), cloud.crs, cloud.source)
+
+
+def register(clouds: list[Cloud], cfg: Config, steps: Steps):
+    """Register every station into the frame of the first; returns (registration, merged cloud)."""
+    from .register.stations import register_stations
+
+    with steps.step(f"Registering {len(clouds)} stations", total=len(clouds)) as advance:
+        reg = register_stations(clouds, cfg, progress=advance)
+    offset = clouds[0].offset
+    parts = []
+    for k, (c, T) in enumerate(zip(clouds, reg.poses)):
+        part = to_frame(c, T, offset)
+        part.attrs = {kk: v for kk, v in part.attrs.items() if kk in ("intensity",)}
+        part.attrs["point_source_id"] = np.full(len(c), k + 1, np.uint16)
+        parts.append(part)
+    merged = Cloud.concat(parts)
+    merged.source = ",".join(c.source for c in clouds)
+    return reg, merged
+
+
+def stations_rows(reg, clouds: list[Cloud]) -> list[dict]:
+    """stations.csv rows: station, file, x, y, z, yaw/roll/pitch (deg), m00..m33."""
+    from .geometry.rigid import roll_pitch_deg, yaw_deg
+
+    rows = []
+    for k, (c, T) in enumerate(zip(clouds, reg.poses)):
+        roll, pitch = roll_pitch_deg(T)
+        row = {"station": k + 1, "file": Path(c.source).name, "x": T[0, 3], "y": T[1, 3], "z": T[2, 3],
+               "yaw_deg": yaw_deg(T), "roll_deg": roll, "pitch_deg": pitch}
+        row.update({f"m{i}{j}": T[i, j] for i in range(4) for j in range(4)})
+        rows.append(row)
+    return rows
+
+
+def write_rows_csv(path: Path, rows: list[dict]) -> None:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, buf.getvalue())
+
+
+def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
+    """Area covered by the scan: occupied cells of a 1 m grid."""
+    ij = np.unique(np.floor(xyz[:, :2] / cell).astype(np.int64), axis=0)
+    return float(len(ij) * cell * cell)
+
+
+def classify_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], labels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Classification (ground 2, vegetation 3/4/5, stem 64) and tree_id (0 = none) per point."""
+    cls = np.full(len(xyz), CLASS_HIGH, np.uint8)
+    cls[hag < 2.0] = CLASS_MEDIUM
+    cls[hag < 0.5] = CLASS_LOW
+    cls[np.abs(hag) <= 0.1] = CLASS_GROUND
+    tree_id = np.zeros(len(xyz), np.uint32) if labels is None else labels.astype(np.uint32)
+    cls[(tree_id > 0) & (hag > 0.1)] = CLASS_STEM
+    return cls, tree_id
+
+
+def run_info(paths, cfg: Config, steps: Steps, t0: float) -> dict:
+    import laspy
+    import scipy
+
+    return {"inputs": [str(p) for p in paths], "version": __version__,
+            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "laspy": laspy.__version__, "started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t0)),
+            "timings_s": steps.timings, "settings": cfg.model_dump(mode="json")}
+
+
+def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False, quiet: bool = False,
+              plot: Plot | None = None, reference: Path | None = None, write_report: bool = True) -> Result:
+    """The whole inventory of one plot: stations → registered cloud → trees and outputs."""
+    from .stems.detect import detect_stems
+    from .stems.measure import label_points, measure_stems
+
+    t0 = time.time()
+    outdir = OutputDir(out, force)
+    try:
+        with Steps(quiet) as steps:
+            clouds = read_stations(paths, steps)
+            reg = None
+            if len(clouds) > 1:
+                reg, cloud = register(clouds, cfg, steps)
+            else:
+                cloud = clouds[0]
+            if plot is not None and plot.radius_m is not None:
+                cloud = cloud.subset(plot.mask(cloud))
+                if len(cloud) == 0:
+                    raise StemmapError("the plot crop contains no points")
+            xyz = cloud.xyz
+            with steps.step("Fitting the ground"):
+                ground = fit_ground(xyz, cfg.terrain)
+                hag = ground.height_above(xyz)
+            with steps.step("Detecting stems"):
+                candidates = detect_stems(xyz, hag, cfg.stems)
+            with steps.step("Measuring stems", total=len(candidates)) as advance:
+                trees = measure_stems(xyz, ground, candidates, cfg, progress=advance)
+            if not trees:
+                raise NoTreesError(f"{cloud.source}: {len(candidates)} stem candidate(s) found, none could be measured")
+            area = (np.pi * plot.radius_m ** 2) if (plot and plot.radius_m) else scanned_area_m2(xyz)
+            summary = {
+                "version": __version__, "n_trees": len(trees), "plot": plot_figures(trees, area),
+                "diameter_classes": diameter_classes(trees, 5.0, area),
+                "inputs": [str(p) for p in paths], "offset": cloud.offset.tolist(),
+                "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs,
+            }
+            rows = None
+            with steps.step("Writing outputs"):
+                write_trees_csv(outdir.path("trees.csv"), trees, cloud.offset)
+                if reg is not None:
+                    rows = stations_rows(reg, clouds)
+                    write_rows_csv(outdir.path("stations.csv"), rows)
+                    summary["stations"] = rows
+                labels = label_points(xyz, hag, trees)
+                cls, tid = classify_points(xyz, hag, trees, labels)
+                out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid,
+                                  **({"intensity": cloud.attrs["intensity"]} if "intensity" in cloud.attrs else {})},
+                                  cloud.crs)
+                write_cloud(outdir.path("cloud.laz"), out_cloud)
+            evaluation = None
+            if reference is not None:
+                from .evaluate import evaluate as run_evaluate, read_reference
+                evaluation = run_evaluate(trees, read_reference(reference))
+                summary["evaluation"] = evaluation.summary() if hasattr(evaluation, "summary") else None
+            summary["run"] = run_info(paths, cfg, steps, t0)
+            summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
+            write_text(outdir.path("summary.json"), json.dumps(summary, indent=2, default=_json_default))
+            if write_report:
+                from .report.html import write_report as report
+                with steps.step("Writing report.html"):
+                    rng = np.random.default_rng(0)
+                    sample = xyz[rng.choice(len(xyz), 200_000, replace=False)] if len(xyz) > 200_000 else xyz
+                    report(outdir.path("report.html"), trees, summary, stations=rows, evaluation=evaluation,
+                           cloud_sample=sample, run_info=summary["run"])
+        written = outdir.commit()
+    except BaseException:
+        outdir.abort()
+        raise
+    return Result(trees, summary, written)
+
+
+def register_only(paths: list[Path], out: Path, cfg: Config, *, force: bool = False, quiet: bool = False) -> Result:
+    """Registration only: stations.csv and merged.laz."""
+    if len(paths) < 2:
+        raise StemmapError("register needs at least two station files")
+    outdir = OutputDir(out, force)
+    try:
+        with Steps(quiet) as steps:
+            clouds = read_stations(paths, steps)
+            reg, merged = register(clouds, cfg, steps)
+            with steps.step("Writing outputs"):
+                rows = stations_rows(reg, clouds)
+                write_rows_csv(outdir.path("stations.csv"), rows)
+                write_cloud(outdir.path("merged.laz"), merged)
+        written = outdir.commit()
+    except BaseException:
+        outdir.abort()
+        raise
+    return Result([], {"stations": rows}, written)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if hasattr(o, "__dataclass_fields__"):
+        return asdict(o)
+    raise TypeError(type(o))

@@ -1,0 +1,205 @@
+"""Slope ground: minimum z per grid cell, robust rejection of low outliers and shrub tops,
+a Delaunay (TIN) surface through the surviving minima, and height above ground for every point.
+
+The TIN is sampled once onto a fine raster so that heights of millions of points are a
+bilinear lookup; outside the TIN's hull the surface continues as a robust plane plus the
+residual of the nearest ground point.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import LinearNDInterpolator
+from scipy.spatial import Delaunay, cKDTree
+
+from .config import TerrainConfig
+from .errors import StemmapError
+
+
+def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance of a random sample of points, m."""
+    n = len(xyz)
+    if n < 2:
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(n, size=min(sample, n), replace=False) if n > sample else np.arange(n)
+    d, _ = cKDTree(xyz).query(xyz[idx], k=2)
+    return float(np.median(d[:, 1]))
+
+
+def auto_cell_size(xyz: np.ndarray) -> float:
+    """Grid cell for the minima: ten point spacings, kept between 0.5 and 2 m."""
+    return float(np.clip(10.0 * point_spacing(xyz), 0.5, 2.0))
+
+
+def grid_minima(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """Step 1: the lowest point of every occupied grid cell (its real x, y, z), (M, 3)."""
+    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    key = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]
+    z = xyz[:, 2]
+    zr = max(float(np.ptp(z)), 1e-9) * 1.0001
+    order = np.argsort(key + (z - z.min()) / zr, kind="stable")  # cell, then height inside it
+    first = np.ones(len(order), bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    return xyz[order[first]]
+
+
+def _local_plane_residuals(pts: np.ndarray, keep: np.ndarray, k: int) -> np.ndarray:
+    """Residual of each point to the least-squares plane of its k nearest kept neighbours."""
+    kp = pts[keep]
+    if len(kp) < 4:
+        return np.zeros(len(pts))
+    k = min(k, len(kp) - 1)
+    _, nb = cKDTree(kp[:, :2]).query(pts[:, :2], k=k + 1)
+    nbp = kp[nb[:, 1:]]  # exclude the nearest (the point itself when it is kept)
+    d = nbp - pts[:, None, :]
+    A = np.concatenate([d[:, :, :2], np.ones(d.shape[:2] + (1,))], axis=2)
+    AtA = np.einsum("nki,nkj->nij", A, A) + 1e-9 * np.eye(3)
+    Atb = np.einsum("nki,nk->ni", A, d[:, :, 2])
+    coef = np.linalg.solve(AtA, Atb[..., None])[..., 0]
+    return -coef[:, 2]  # point z minus plane z at the point
+
+
+def robust_minima(minima: np.ndarray, outlier_m: float, max_slope_deg: float, k: int = 12,
+                  iterations: int = 3) -> np.ndarray:
+    """Step 2 (robust variant): reject minima far above (shrub tops, logs) or below (noise,
+    mixed pixels) the plane of their neighbours; the tolerance grows with the neighbourhood's
+    spacing times the steepest plausible slope."""
+    keep = np.ones(len(minima), bool)
+    if len(minima) < 5:
+        return keep
+    _, d = None, cKDTree(minima[:, :2]).query(minima[:, :2], k=2)[0][:, 1]
+    tol = outlier_m + 0.25 * d * np.tan(np.radians(max_slope_deg))
+    for _ in range(iterations):
+        res = _local_plane_residuals(minima, keep, k)
+        new = np.abs(res) <= tol
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return keep
+
+
+@dataclass
+class GroundModel:
+    """A ground surface z(x, y): TIN of robust grid minima, rasterised for fast lookup."""
+    points: np.ndarray  # (M, 3) ground points used for the TIN
+    origin: np.ndarray  # raster origin (x0, y0)
+    step: float  # raster step, m
+    grid: np.ndarray  # (nx, ny) ground heights
+    plane: np.ndarray  # a, b, c of z = a x + b y + c (extrapolation)
+    cell: float  # minima grid cell, m
+
+    def z_at(self, xy: np.ndarray) -> np.ndarray:
+        """Ground height at planimetric positions (N, 2) by bilinear lookup."""
+        xy = np.atleast_2d(np.asarray(xy, float))[:, :2]
+        nx, ny = self.grid.shape
+        u = (xy[:, 0] - self.origin[0]) / self.step
+        v = (xy[:, 1] - self.origin[1]) / self.step
+        inside = (u >= 0) & (v >= 0) & (u <= nx - 1) & (v <= ny - 1)
+        i = np.clip(np.floor(u).astype(np.int64), 0, nx - 2)
+        j = np.clip(np.floor(v).astype(np.int64), 0, ny - 2)
+        fu, fv = np.clip(u - i, 0, 1), np.clip(v - j, 0, 1)
+        g = self.grid
+        z = (g[i, j] * (1 - fu) * (1 - fv) + g[i + 1, j] * fu * (1 - fv)
+             + g[i, j + 1] * (1 - fu) * fv + g[i + 1, j + 1] * fu * fv)
+        out = ~inside | ~np.isfinite(z)
+        if out.any():
+            z[out] = self._extrapolate(xy[out])
+        return z
+
+    def _extrapolate(self, xy: np.ndarray) -> np.ndarray:
+        a, b, c = self.plane
+        _, nn = cKDTree(self.points[:, :2]).query(xy)
+        p = self.points[nn]
+        resid = p[:, 2] - (a * p[:, 0] + b * p[:, 1] + c)
+        return a * xy[:, 0] + b * xy[:, 1] + c + resid
+
+    def height_above(self, xyz: np.ndarray) -> np.ndarray:
+        """Height of every point above the local ground, m."""
+        return xyz[:, 2] - self.z_at(xyz[:, :2])
+
+    def ground_mask(self, xyz: np.ndarray, tol_m: float = 0.15) -> np.ndarray:
+        """Points within ``tol_m`` of the ground surface."""
+        return np.abs(self.height_above(xyz)) <= tol_m
+
+    def slope_deg(self) -> float:
+        """Mean slope of the fitted plane, degrees."""
+        a, b, _ = self.plane
+        return float(np.degrees(np.arctan(np.hypot(a, b))))
+
+
+def _robust_plane(p: np.ndarray) -> np.ndarray:
+    A = np.column_stack([p[:, 0], p[:, 1], np.ones(len(p))])
+    w = np.ones(len(p))
+    for _ in range(5):
+        coef, *_ = np.linalg.lstsq(A * w[:, None], p[:, 2] * w, rcond=None)
+        r = p[:, 2] - A @ coef
+        s = max(1.4826 * np.median(np.abs(r)), 1e-3)
+        w = 1.0 / np.maximum(1.0, np.abs(r) / (2 * s))
+    return coef
+
+
+def refine_to_surface(xyz: np.ndarray, model: "GroundModel", pts: np.ndarray, band_m: float) -> np.ndarray:
+    """Step 4: the minimum of a cell sits in the low tail of the range noise; move each TIN
+    vertex by the mean residual of the points within ``band_m`` of the surface in its cell,
+    which removes that density-dependent bias."""
+    r = model.height_above(xyz)
+    near = np.abs(r) <= band_m
+    if not near.any():
+        return pts
+    cell = model.cell
+    keys_pts = np.floor(pts[:, :2] / cell).astype(np.int64)
+    keys_near = np.floor(xyz[near, :2] / cell).astype(np.int64)
+    lo = np.minimum(keys_pts.min(0), keys_near.min(0))
+    span = np.maximum(keys_pts.max(0), keys_near.max(0)) - lo + 1
+    kp = (keys_pts[:, 0] - lo[0]) * span[1] + (keys_pts[:, 1] - lo[1])
+    kn = (keys_near[:, 0] - lo[0]) * span[1] + (keys_near[:, 1] - lo[1])
+    uk, inv, cnt = np.unique(kn, return_inverse=True, return_counts=True)
+    mean_r = np.bincount(inv, weights=r[near]) / cnt
+    pos = np.searchsorted(uk, kp)
+    pos = np.clip(pos, 0, len(uk) - 1)
+    hit = (uk[pos] == kp) & (cnt[pos] >= 3)
+    out = pts.copy()
+    out[hit, 2] += mean_r[pos[hit]]
+    return out
+
+
+def _surface(xyz: np.ndarray, pts: np.ndarray, cell: float) -> GroundModel:
+    """Rasterise the Delaunay surface through ``pts`` over the extent of ``xyz``."""
+    plane = _robust_plane(pts)
+    step = cell / 4.0
+    lo = xyz[:, :2].min(axis=0)
+    hi = xyz[:, :2].max(axis=0)
+    nx = int(np.ceil((hi[0] - lo[0]) / step)) + 2
+    ny = int(np.ceil((hi[1] - lo[1]) / step)) + 2
+    gx = lo[0] + step * np.arange(nx)
+    gy = lo[1] + step * np.arange(ny)
+    GX, GY = np.meshgrid(gx, gy, indexing="ij")
+    grid = np.full((nx, ny), np.nan)
+    if len(pts) >= 3 and np.linalg.matrix_rank(pts[:, :2] - pts[:, :2].mean(0)) == 2:
+        tin = LinearNDInterpolator(Delaunay(pts[:, :2]), pts[:, 2])
+        grid = tin(GX, GY)
+    model = GroundModel(pts, lo, step, grid, plane, cell)
+    miss = ~np.isfinite(grid)
+    if miss.any():
+        grid[miss] = model._extrapolate(np.column_stack([GX[miss], GY[miss]]))
+    return model
+
+
+def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> GroundModel:
+    """Slope ground: grid minima (1), robust rejection (2), Delaunay surface (3), refinement
+    of the vertices to the centre of the ground returns (4)."""
+    cfg = cfg or TerrainConfig()
+    xyz = np.asarray(xyz, float)
+    if len(xyz) < 10:
+        raise StemmapError("too few points to model the ground")
+    cell = cfg.cell_size_m or auto_cell_size(xyz)
+    minima = grid_minima(xyz, cell)
+    keep = robust_minima(minima, cfg.outlier_m, cfg.max_slope_deg)
+    pts = minima[keep] if keep.sum() >= 3 else minima
+    model = _surface(xyz, pts, cell)
+    if cfg.refine_band_m > 0:
+        model = _surface(xyz, refine_to_surface(xyz, model, pts, cfg.refine_band_m), cell)
+    return model
