@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from ..config import StemsConfig
 from ..errors import NoTreesError
-from ..geometry.circle import arc_coverage_deg, fit_ransac, fit_robust, residuals
+from ..geometry.circle import fit_ransac, fit_robust, residuals
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
@@ -197,7 +197,7 @@ def stem_circles(pts: np.ndarray, hag: np.ndarray, cfg: StemsConfig, spacing: fl
         if n_inl < min_points or inside > MAX_INSIDE_FRACTION * n_inl:
             misses += 1
             continue
-        arc = max(arc_coverage_deg(h_pts[near][:, :2], c.cx, c.cy) if False else c.arc_deg for c in good)
+        arc = max(c.arc_deg for c in good)
         if arc < MIN_ARC_DEG:
             misses += 1
             continue
