@@ -12,8 +12,16 @@ from .errors import StemmapError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="stemmap — stem maps (tree positions, DBH, heights, crown base, plot figures) from forest laser scans.")
-err = Console(stderr=True)
-out = Console()
+
+
+class _Out:
+    """Consoles made on use, so that they write to the streams of the moment (tests, pipes)."""
+
+    def print(self, *a, **k):
+        Console(soft_wrap=True).print(*a, **k)
+
+
+out = _Out()
 
 OutOpt = typer.Option(..., "-o", "--out", help="output folder (created; must be empty unless --force)")
 ForceOpt = typer.Option(False, "--force", help="allow writing into a non-empty output folder")
@@ -22,7 +30,7 @@ ConfigOpt = typer.Option(None, "--config", help="TOML file with settings (see `s
 
 
 def _fail(msg: str, code: int = 1):
-    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error:[/] {msg}", highlight=False, markup=True)
     raise typer.Exit(code)
 
 

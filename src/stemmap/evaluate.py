@@ -220,8 +220,9 @@ def read_trees(path: str | Path) -> list[Tree]:
     return trees_from_rows(rows)
 
 
-def tree_set(trees) -> TreeSet:
-    """A TreeSet from Tree records, trees.csv row dicts, a trees.csv path or a TreeSet."""
+def tree_set(trees, offset=None) -> TreeSet:
+    """A TreeSet from Tree records, trees.csv row dicts, a trees.csv path or a TreeSet;
+    ``offset`` (a cloud's origin, as in ``trees_to_csv``) is added to x, y."""
     if isinstance(trees, TreeSet):
         return trees
     source = ""
@@ -232,7 +233,8 @@ def tree_set(trees) -> TreeSet:
     has_top = any(t.top_visible is not None for t in trees)
     return TreeSet(
         ids=[str(t.tree_id) for t in trees],
-        xy=np.array([[t.x, t.y] for t in trees], float).reshape(-1, 2),
+        xy=np.array([[t.x, t.y] for t in trees], float).reshape(-1, 2)
+        + (0.0 if offset is None else np.asarray(offset, float)[:2]),
         dbh_cm=f("dbh_cm"), height_m=f("height_m"), crown_base_m=f("crown_base_m"),
         volume_m3=f("volume_m3"),
         top_visible=np.array([bool(t.top_visible) for t in trees]) if has_top else None,
@@ -321,17 +323,51 @@ class Alignment:
                 "n_pairs": self.n_pairs, "rmse_m": _num(self.rmse_m), "iterations": self.iterations}
 
 
+def coarse_align(det: TreeSet, ref: TreeSet, gate_m: float = 0.5, max_rotation_deg: float = 180.0,
+                 step_deg: float | None = None) -> np.ndarray:
+    """Step 2a (optional): a global start for step 2 when the frames differ by a rotation.
+
+    For each trial rotation within ±``max_rotation_deg`` every detection–reference offset votes
+    in a grid of ``gate_m`` cells; the mean offset of the fullest cell is the translation, and the
+    trial that brings the most detections within ``gate_m`` of a reference tree wins. The step
+    (default) keeps the arc error at the stem map's edge below half the gate.
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry.rigid import se2
+
+    extent = float(np.max(np.linalg.norm(det.xy - det.xy.mean(0), axis=1), initial=1.0))
+    step = step_deg or float(np.clip(np.degrees(0.5 * gate_m / max(extent, 1e-6)), 0.1, 2.0))
+    ref_tree = cKDTree(ref.xy)
+    best = (-1, np.inf, np.eye(3))
+    for th in np.radians(np.arange(-max_rotation_deg, max_rotation_deg + step / 2, step)):
+        T = se2(th, 0.0, 0.0)
+        p = det.xy @ T[:2, :2].T
+        off = (ref.xy[None, :, :] - p[:, None, :]).reshape(-1, 2)
+        _, inv, cnt = np.unique(np.floor(off / gate_m).astype(np.int64), axis=0,
+                                return_inverse=True, return_counts=True)
+        t = off[inv.ravel() == np.argmax(cnt)].mean(0)
+        d, _ = ref_tree.query(p + t)
+        ok = d <= gate_m
+        score, resid = int(ok.sum()), float(np.mean(d[ok] ** 2)) if ok.any() else np.inf
+        if (score, -resid) > (best[0], -best[1]):
+            best = (score, resid, se2(th, *t))
+    return best[2]
+
+
 def align_rigid(det: TreeSet, ref: TreeSet, gate_m: float = 0.5, search_m: float = 2.0,
-                iterations: int = 40, dbh_weight_m_per_cm: float = 0.01) -> Alignment:
+                iterations: int = 40, dbh_weight_m_per_cm: float = 0.01,
+                start: np.ndarray | None = None) -> Alignment:
     """Step 2: 2D rigid alignment of the stem map onto the reference (ICP on stem centres).
 
-    From the identity, alternate optimal matching (gate shrinking geometrically from
-    ``search_m`` to ``gate_m``) and a Kabsch fit of the matched centres, until the matching at
-    the final gate no longer changes. Needs ≥ 3 pairs; raises StemmapError otherwise.
+    From ``start`` (default the identity), alternate optimal matching (gate shrinking
+    geometrically from ``search_m`` to ``gate_m``) and a Kabsch fit of the matched centres,
+    until the matching at the final gate no longer changes. Needs ≥ 3 pairs; raises
+    StemmapError otherwise.
     """
     from .geometry.rigid import apply, kabsch
 
-    T = np.eye(3)
+    T = np.eye(3) if start is None else np.asarray(start, float)
     last = None
     k = 0
     for k in range(1, iterations + 1):
@@ -432,6 +468,10 @@ class Evaluation:
     trees_source: str = ""
     warnings: list[str] = field(default_factory=list)
 
+    def summary(self) -> dict:
+        """The evaluation.json dict (for summary.json)."""
+        return self.to_dict()
+
     @property
     def matched(self) -> list[dict]:
         return [r for r in self.rows if r["status"] == "matched"]
@@ -474,7 +514,8 @@ def _in_region(xy: np.ndarray, stations_xy: np.ndarray, max_distance_m: float | 
 def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: float = 7.0,
              stations=None, max_distance_m: float | None = None, gate_m: float = 0.5,
              dbh_weight_m_per_cm: float = 0.01, align: bool = False,
-             align_search_m: float = 2.0) -> Evaluation:
+             align_search_m: float = 2.0, align_rotation_deg: float = 0.0,
+             offset=None) -> Evaluation:
     """Compare a stem map with a reference tally (steps 1-4 of the module docstring).
 
     ``trees``: Tree records, trees.csv rows or a trees.csv path. ``reference``: a path (with
@@ -482,6 +523,11 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
     frame (stations.csv / truth_stations.csv path, dicts or an array); with ``max_distance_m``
     only trees within that distance of a station are scored (no stations: the reference origin,
     i.e. the plot centre of a field tally). ``gate_m``: largest centre distance of a pair, m.
+    ``align``: rigid 2D alignment onto the reference (step 2) from the identity, or, with
+    ``align_rotation_deg`` > 0, from a global search over rotations within ± that angle and any
+    translation (step 2a; 180 = unknown heading).
+    ``offset``: the cloud origin to add to Tree x, y (trees held relative to ``Cloud.offset``);
+    not needed for a trees.csv, which already holds it.
     """
     from .geometry.rigid import apply
 
@@ -489,7 +535,7 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
         raise StemmapError(f"gate_m must be > 0 (got {gate_m})")
     if max_distance_m is not None and max_distance_m <= 0:
         raise StemmapError(f"max_distance_m must be > 0 (got {max_distance_m})")
-    det = tree_set(trees)
+    det = tree_set(trees, offset)
     ref = reference if isinstance(reference, TreeSet) else read_reference(reference, plot)
     if not len(ref):
         raise InputError(ref.source or "reference", "no trees")
@@ -497,8 +543,14 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
     alignment = None
     T = np.eye(3)
     if align and len(det):
-        alignment = align_rigid(det, ref, gate_m, align_search_m, dbh_weight_m_per_cm=dbh_weight_m_per_cm)
+        start = coarse_align(det, ref, gate_m, align_rotation_deg) if align_rotation_deg > 0 else None
+        alignment = align_rigid(det, ref, gate_m, align_search_m, dbh_weight_m_per_cm=dbh_weight_m_per_cm,
+                                start=start)
         T = alignment.T
+        possible = min(len(det), len(ref))
+        if alignment.n_pairs < 0.5 * possible:
+            warnings.append(f"alignment paired only {alignment.n_pairs} of {possible} possible stems: the "
+                            "frames may differ by more than the search; try a global rotation search")
     det_xy = apply(T, det.xy) if len(det) else det.xy
     st_xy = read_station_xy(stations)
     if len(st_xy):
@@ -553,7 +605,7 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
         top = error_stats(det.height_m[mi][tv], ref.height_m[mj][tv])
     settings = {"min_dbh_cm": min_dbh_cm, "max_distance_m": max_distance_m, "gate_m": gate_m,
                 "dbh_weight_m_per_cm": dbh_weight_m_per_cm, "align": align,
-                "align_search_m": align_search_m, "plot": plot,
+                "align_search_m": align_search_m, "align_rotation_deg": align_rotation_deg, "plot": plot,
                 "n_stations": int(len(read_station_xy(stations)))}
     return Evaluation(
         n_reference=n_ref, n_detected=n_det, n_matched=n_match,
@@ -613,7 +665,7 @@ def dbh_figures(ev: Evaluation):
     ax.plot(lim, lim, color="0.4", lw=1, label="1:1")
     ax.scatter(ref, mea, s=16, color="tab:green", edgecolor="k", lw=0.4, label=f"{len(m)} matched trees")
     ax.set(xlim=lim, ylim=lim, xlabel="reference DBH (cm)", ylabel="measured DBH (cm)", aspect="equal",
-           title=f"DBH: bias {_fmt(ev.dbh.bias)} cm, RMSE {_fmt(ev.dbh.rmse)} cm")
+           title=f"DBH: bias {ev.dbh.bias:+.2f} cm, RMSE {ev.dbh.rmse:.2f} cm" if ev.dbh.n else "DBH")
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3)
     f1.tight_layout()
@@ -621,7 +673,8 @@ def dbh_figures(ev: Evaluation):
     ax = f2.add_subplot()
     err = mea - ref
     if len(err):
-        w = max(0.25, float(np.ceil(4 * (np.ptp(err) / max(1, np.sqrt(len(err))))) / 4))
+        span = max(float(np.ptp(err)), 1e-9)
+        w = next((c for c in (0.1, 0.25, 0.5, 1.0, 2.0, 5.0) if span / c <= max(6, 2 * np.sqrt(len(err)))), 10.0)
         bins = np.arange(np.floor(err.min() / w) * w, err.max() + w, w)
         ax.hist(err, bins=bins if len(bins) > 1 else 1, color="tab:green", edgecolor="k", lw=0.4)
     ax.axvline(0, color="0.4", lw=1)
@@ -649,3 +702,38 @@ def write_evaluation(out, ev: Evaluation) -> list[Path]:
         _save_figure(fig, p)
         written.append(p)
     return written
+
+
+def run_evaluate_command(trees, reference, out_dir, *, plot=None, gate_m: float = 0.5,
+                         min_dbh_cm: float = 7.0, stations=None, max_distance_m: float | None = None,
+                         align: bool = False, align_rotation_deg: float = 0.0, force: bool = False,
+                         report: bool = True) -> dict:
+    """``stemmap evaluate``: evaluate and write evaluation.json, evaluation_trees.csv, the two
+    figures and (``report``) a report.html with the stem map and the evaluation, into a new
+    ``out_dir``. A summary.json beside a trees.csv lends its plot figures to the report.
+    Returns {"summary": evaluation.json dict, "written": paths, "evaluation": Evaluation}."""
+    from .io.atomic import OutputDir
+
+    ev = evaluate(trees, reference, plot=plot, gate_m=gate_m, min_dbh_cm=min_dbh_cm, stations=stations,
+                  max_distance_m=max_distance_m, align=align, align_rotation_deg=align_rotation_deg)
+    od = OutputDir(out_dir, force)
+    try:
+        write_evaluation(od, ev)
+        if report:
+            from .report.html import write_report
+            summary = {}
+            near = Path(trees).parent / "summary.json" if isinstance(trees, (str, Path)) else None
+            if near is not None and near.is_file():
+                try:
+                    summary = json.loads(near.read_text(encoding="utf-8"))
+                except (OSError, ValueError):
+                    summary = {}
+            run = {"command": "stemmap evaluate", "trees": ev.trees_source, "reference": ev.reference_source,
+                   "settings": ev.settings}
+            write_report(od.path("report.html"), trees, summary, stations=stations, evaluation=ev,
+                         run_info=run, title="Stem map evaluation")
+        written = od.commit()
+    except BaseException:
+        od.abort()
+        raise
+    return {"summary": ev.to_dict(), "written": written, "evaluation": ev}

@@ -82,7 +82,7 @@ def plot_figures(trees: list[Tree], area_m2: float) -> dict:
     h = np.array([t.height_m if t.height_m is not None else np.nan for t in trees], float)
     vol = np.array([t.volume_m3 if t.volume_m3 is not None else np.nan for t in trees], float)
     hv = np.isfinite(h)
-    n_dom = max(1, int(round(100 * ha))) if n else 0
+    n_dom = max(1, int(round(100 * ha))) if (n and math.isfinite(ha)) else n
     order = np.argsort(-dbh)
     dom = [i for i in order if hv[i]][:n_dom]
     fig = {

@@ -189,7 +189,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             evaluation = None
             if reference is not None:
                 from .evaluate import evaluate as run_evaluate, read_reference
-                evaluation = run_evaluate(trees, read_reference(reference))
+                evaluation = run_evaluate(trees, read_reference(reference), offset=cloud.offset)
                 summary["evaluation"] = evaluation.summary() if hasattr(evaluation, "summary") else None
             summary["run"] = run_info(paths, cfg, steps, t0)
             summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
@@ -200,7 +200,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                     rng = np.random.default_rng(0)
                     sample = xyz[rng.choice(len(xyz), 200_000, replace=False)] if len(xyz) > 200_000 else xyz
                     report(outdir.path("report.html"), trees, summary, stations=rows, evaluation=evaluation,
-                           cloud_sample=sample, run_info=summary["run"])
+                           cloud_sample=sample, run_info=summary["run"], offset=cloud.offset)
         written = outdir.commit()
     except BaseException:
         outdir.abort()

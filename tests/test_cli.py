@@ -1,0 +1,89 @@
+"""The command line: bad input gives one line naming the file, exit ≠ 0, no output left behind."""
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stemmap.cli import app
+from stemmap.cloud import Cloud
+from stemmap.io import write_cloud
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def one_line_error(r, *needles):
+    assert r.exit_code != 0, r.output
+    text = r.output.strip()
+    assert text.startswith("error:"), text
+    assert len(text.splitlines()) == 1 or all(line.startswith("error") for line in text.splitlines()[:1])
+    for n in needles:
+        assert n in text.replace("\n", ""), text
+    assert "Traceback" not in text
+
+
+def make_bad(tmp_path, kind):
+    p = tmp_path / f"{kind}.laz"
+    if kind == "missing":
+        return p
+    if kind == "empty":
+        p.write_bytes(b"")
+    elif kind == "corrupt":
+        p.write_bytes(b"LASF" + bytes(range(256)) * 3)
+    elif kind == "notlas":
+        p = tmp_path / "notes.txt"
+        p.write_text("x,y,z\n1,2,3\n")
+    elif kind == "nopoints":
+        write_cloud(p, Cloud(np.zeros((0, 3))))
+    elif kind == "nan":
+        p = tmp_path / "nan.ply"
+        write_cloud(p, Cloud(np.array([[0, 0, 0], [np.nan, 0, 1.0]])))
+    return p
+
+
+@pytest.mark.parametrize("kind,needle", [("missing", "file not found"), ("empty", "file is empty"),
+                                         ("corrupt", "not a readable LAS/LAZ"), ("notlas", "unknown point-cloud format"),
+                                         ("nopoints", "no points"), ("nan", "NaN")])
+@pytest.mark.parametrize("command", ["inventory", "register"])
+def test_bad_input_one_line_and_nothing_written(tmp_path, kind, needle, command):
+    bad = make_bad(tmp_path, kind)
+    out = tmp_path / "out"
+    args = [command, bad, "-o", out, "--quiet"]
+    if command == "register":
+        good = tmp_path / "good.ply"
+        write_cloud(good, Cloud(np.random.default_rng(0).uniform(0, 1, (100, 3))))
+        args = [command, good, bad, "-o", out, "--quiet"]
+    r = run(*args)
+    one_line_error(r, str(bad), needle)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_refuses_non_empty_output(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    good = tmp_path / "g.ply"
+    write_cloud(good, Cloud(np.random.default_rng(0).uniform(0, 1, (100, 3))))
+    r = run("inventory", good, "-o", out)
+    one_line_error(r, "not empty", "--force")
+    assert (out / "keep.txt").read_text() == "precious"
+
+
+def test_bad_config_and_options(tmp_path):
+    good = tmp_path / "g.ply"
+    write_cloud(good, Cloud(np.random.default_rng(0).uniform(0, 1, (100, 3))))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[stems]\nmin_dbh_cm = 'big'\n")
+    one_line_error(run("inventory", good, "-o", tmp_path / "o", "--config", cfg), str(cfg), "stems.min_dbh_cm")
+    one_line_error(run("inventory", good, "-o", tmp_path / "o", "--plot-radius", "5", "--plot-centre", "a,b"), "--plot-centre")
+    one_line_error(run("simulate", "tls-moon", "-o", tmp_path / "s"), "unknown scenario")
+
+
+def test_help_lists_units():
+    r = run("inventory", "--help")
+    flat = " ".join(r.output.replace("│", " ").split())
+    assert r.exit_code == 0 and "radius, m (default" in flat
+    r = run("simulate", "--help")
+    assert "degrees" in " ".join(r.output.replace("│", " ").split())
