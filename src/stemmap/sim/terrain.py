@@ -30,6 +30,7 @@ class Terrain:
     z: np.ndarray         # (ny, nx) surface heights incl. micro-relief and litter
     z_smooth: np.ndarray  # (ny, nx) plane + undulation
     bound_m: float        # max |surface - plane|, for the ray caster's slab test
+    waves: np.ndarray     # (k, 4) undulation sinusoids: amplitude, kx, ky, phase
 
     @property
     def tan_slope(self) -> float:
@@ -81,6 +82,14 @@ def undulation(xy: np.ndarray, waves: np.ndarray) -> np.ndarray:
     return z
 
 
+def smooth_raster(slope_deg: float, waves: np.ndarray, x0: float, y0: float, dx: float,
+                  shape: tuple[int, int]) -> np.ndarray:
+    """Steps 1+2 on the raster: plane + undulation at the grid nodes."""
+    ny, nx = shape
+    X, Y = np.meshgrid(x0 + dx * np.arange(nx), y0 + dx * np.arange(ny))
+    return np.tan(np.radians(slope_deg)) * X + undulation(np.stack([X, Y], axis=-1), waves)
+
+
 def make_terrain(rng: np.random.Generator, extent: tuple[float, float, float, float],
                  slope_deg: float = 30.0, undulation_m: float | None = None,
                  micro_m: float = 0.02, litter: bool = True, dx: float = 0.05) -> Terrain:
@@ -95,7 +104,6 @@ def make_terrain(rng: np.random.Generator, extent: tuple[float, float, float, fl
     xs = xmin + dx * np.arange(nx)
     ys = ymin + dx * np.arange(ny)
     X, Y = np.meshgrid(xs, ys)
-    XY = np.stack([X, Y], axis=-1)
 
     amp = rng.uniform(0.1, 0.3) if undulation_m is None else float(undulation_m)
     k = 4
@@ -104,7 +112,7 @@ def make_terrain(rng: np.random.Generator, extent: tuple[float, float, float, fl
     share = rng.dirichlet(np.ones(k))
     waves = np.column_stack([amp * share, 2 * np.pi / lam * np.cos(ang),
                              2 * np.pi / lam * np.sin(ang), rng.uniform(0, 2 * np.pi, k)])
-    z_smooth = np.tan(np.radians(slope_deg)) * X + undulation(XY, waves)
+    z_smooth = smooth_raster(slope_deg, waves, xmin, ymin, dx, X.shape)
 
     # Step 3: micro-relief, σ = micro_m, correlation ≈ 3 cells
     micro = np.zeros_like(X)
@@ -130,4 +138,4 @@ def make_terrain(rng: np.random.Generator, extent: tuple[float, float, float, fl
     z = z_smooth + micro + lumps
     plane = np.tan(np.radians(slope_deg)) * X
     bound = float(np.abs(z - plane).max()) + 0.01
-    return Terrain(float(slope_deg), float(xmin), float(ymin), float(dx), z, z_smooth, bound)
+    return Terrain(float(slope_deg), float(xmin), float(ymin), float(dx), z, z_smooth, bound, waves)

@@ -1,0 +1,51 @@
+"""Simulated terrestrial laser scans of real stands with known truth.
+
+``simulate(scenario, out_dir, seed=0, plot=None, **options)`` writes, into ``out_dir``:
+
+- ``station_01.laz`` … — one file per station, each in its own levelled frame (origin at the
+  scanner centre, z up, a random heading); attributes ``intensity`` (uint16), ``gps_time`` (s),
+- ``truth_trees.csv`` — tree_id, x, y (stem centre at 1.3 m above the local ground), z_ground,
+  dbh_cm, height_m, crown_base_m, volume_m3, lean_deg, top_visible, then in_plot (the tally
+  plot, radius 20 m), in_belt (the 30 × 10 m belt transect), field_tree (tally tree number),
+  height_measured, axis_ratio, bark_mm, crown_radius_m, x_world, y_world; in station_01's frame,
+- ``truth_saplings.csv`` (stems below the 7 cm threshold), ``truth_stations.csv`` (station,
+  file, x, y, z, yaw_deg, roll_deg, pitch_deg, m00..m33: station → station_01 frame),
+- ``truth_ground.npz`` (``slope_deg`` and undulation ``waves`` of the smooth ground, the raster
+  ``relief_mm`` (surface − smooth, int8 mm) on ``x0, y0, dx``, ``T_world_to_out``,
+  and ``xyz_smooth`` sample points of the smooth ground in the output frame; see
+  :func:`load_truth` → ``Truth.ground_z(xy)``),
+- ``truth_visibility.csv`` (tree_id, station, distance_m, n_stem_points, n_points_bh,
+  arc_deg_bh), ``station_XX_truth.npz`` (per point: kind, obj, range_true, mixed),
+  ``truth.json`` (summary).
+
+Scenarios: ``"tls-slope"`` (30°) and ``"tls-flat"`` (2°). ``plot``: tally plot id 1–8,
+``None`` (chosen by the seed) or ``"synthetic"``. Options: see :class:`ScenarioOptions`, e.g.
+``n_stations``, ``spacing_m``, ``slope_deg``, ``angular_step_deg`` (1.0 = coarse, fast),
+``noise_m``, ``max_range_m``, ``station_xy`` (explicit positions, world x up the slope).
+
+What a method must cope with: occlusion (stems, branches, porous crowns, shrubs 0.3–1 m from
+a third of the stems, saplings), 30° ground with undulation, micro-relief and litter, stems
+leaning up to 5° with elliptic (q 0.9–1) bark-furrowed sections (a perfect circle fit reads
+≈ 0.2–0.4 cm under the tally DBH: the furrows are cut into the tape envelope), 1 cm range
+noise, a beam footprint growing with range and mixed pixels at stem edges.
+
+A pair of stations sharing only a few trees: place two stations and shorten the range, e.g.
+``simulate("tls-flat", out, seed=0, plot=1, station_xy=[(-4, 0), (4, 0)], max_range_m=10,
+angular_step_deg=0.5)`` — five trees are seen by both stations (≥ 10 stem points at breast
+height each); ``shared_trees(out, "station_01", "station_02")`` lists them (from
+``truth_visibility.csv``), so a test can assert the count it relies on.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .scenarios import SCENARIOS, ScenarioOptions, run_tls
+from .truth import Truth, load_truth, shared_trees
+
+__all__ = ["simulate", "SCENARIOS", "ScenarioOptions", "load_truth", "Truth", "shared_trees"]
+
+
+def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, **options) -> dict:
+    """Simulate ``scenario`` into ``out_dir`` (deterministic from ``seed``); returns the summary
+    with ``paths`` (stations, truth files), points per station and the run time."""
+    return run_tls(scenario, out_dir, seed=seed, plot=plot, **options)
