@@ -82,33 +82,6 @@ def register(clouds: list[Cloud], cfg: Config, steps: Steps):
     return reg, merged
 
 
-def stations_rows(reg, clouds: list[Cloud]) -> list[dict]:
-    """stations.csv rows: station, file, x, y, z, yaw/roll/pitch (deg), m00..m33."""
-    from .geometry.rigid import roll_pitch_deg, yaw_deg
-
-    rows = []
-    for k, (c, T) in enumerate(zip(clouds, reg.poses)):
-        roll, pitch = roll_pitch_deg(T)
-        row = {"station": k + 1, "file": Path(c.source).name, "x": T[0, 3], "y": T[1, 3], "z": T[2, 3],
-               "yaw_deg": yaw_deg(T), "roll_deg": roll, "pitch_deg": pitch}
-        row.update({f"m{i}{j}": T[i, j] for i in range(4) for j in range(4)})
-        rows.append(row)
-    return rows
-
-
-def write_rows_csv(path: Path, rows: list[dict]) -> None:
-    import csv
-    import io
-
-    buf = io.StringIO()
-    if rows:
-        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in r.items()})
-    write_text(path, buf.getvalue())
-
-
 def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
     """Area covered by the scan: occupied cells of a 1 m grid."""
     ij = np.unique(np.floor(xyz[:, :2] / cell).astype(np.int64), axis=0)
@@ -177,8 +150,8 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             with steps.step("Writing outputs"):
                 write_trees_csv(outdir.path("trees.csv"), trees, cloud.offset)
                 if reg is not None:
-                    rows = stations_rows(reg, clouds)
-                    write_rows_csv(outdir.path("stations.csv"), rows)
+                    rows = reg.rows()
+                    reg.write_csv(outdir.path("stations.csv"))
                     summary["stations"] = rows
                 labels = label_points(xyz, hag, trees)
                 cls, tid = classify_points(xyz, hag, trees, labels)
@@ -218,8 +191,8 @@ def register_only(paths: list[Path], out: Path, cfg: Config, *, force: bool = Fa
             clouds = read_stations(paths, steps)
             reg, merged = register(clouds, cfg, steps)
             with steps.step("Writing outputs"):
-                rows = stations_rows(reg, clouds)
-                write_rows_csv(outdir.path("stations.csv"), rows)
+                rows = reg.rows()
+                reg.write_csv(outdir.path("stations.csv"))
                 write_cloud(outdir.path("merged.laz"), merged)
         written = outdir.commit()
     except BaseException:

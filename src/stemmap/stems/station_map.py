@@ -18,7 +18,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..config import Config
-from ..geometry.circle import fit_robust
+from ..geometry.circle import fit_algebraic, fit_robust
 
 BAND_M = (0.5, 3.0)  # heights above ground of the trunk band, m
 MIN_RANGE_M = 0.6  # returns nearer than this (pole, operator) are ignored, m
@@ -144,10 +144,30 @@ def trunk_patches(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return new.reshape(-1)[lab], len(uniq) - 1
 
 
+def estimate_lean(xy: np.ndarray, h: np.ndarray, max_lean: float = 0.2) -> np.ndarray:
+    """Horizontal drift of a trunk's centre per metre of height: the algebraic (Kåsa) circle
+    fit with centre linear in height, x² + y² + (D0 + D1 h) x + (E0 + E1 h) y + F(h) = 0, which
+    stays linear least squares. Returns (0, 0) when the drift is implausible (> ``max_lean``)."""
+    m = xy.mean(axis=0)
+    p = xy - m
+    hc = h - h.mean()
+    A = np.column_stack([p[:, 0], p[:, 0] * hc, p[:, 1], p[:, 1] * hc, np.ones(len(p)), hc, hc ** 2])
+    b = -(p ** 2).sum(axis=1)
+    if len(p) < 20 or np.ptp(h) < 0.5:
+        return np.zeros(2)
+    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
+    lean = -0.5 * np.array([coef[1], coef[3]])
+    return lean if np.all(np.isfinite(lean)) and np.hypot(*lean) <= max_lean else np.zeros(2)
+
+
 def fit_trunk_circles(xy: np.ndarray, labels: np.ndarray, n_labels: int, cfg: Config,
-                      min_points: int = 20, max_fit_points: int = 3000,
-                      rng: np.random.Generator | None = None) -> StemMap:
+                      h: np.ndarray | None = None, h_ref: float = 1.3, min_points: int = 20,
+                      max_fit_points: int = 1000, rng: np.random.Generator | None = None) -> StemMap:
     """Step 1e: a least-squares circle through the points of every trunk patch.
+
+    With heights ``h`` the patch's points are first shifted by the trunk's lean (see
+    ``estimate_lean``) to the reference height ``h_ref``, so that the centre is that of the
+    section at ``h_ref`` whichever part of the trunk the station sees.
 
     Patches are rejected for an implausible radius (``stems.min_dbh_cm``/``max_dbh_cm``), too few
     points, a centre not behind the visible surface, an arc too flat to show its curvature
@@ -168,6 +188,11 @@ def fit_trunk_circles(xy: np.ndarray, labels: np.ndarray, n_labels: int, cfg: Co
         if len(pts_i) > max_fit_points:
             pts_i = rng.choice(pts_i, max_fit_points, replace=False)
         p = xy[pts_i]
+        if h is not None:
+            p = p - estimate_lean(p, h[pts_i])[None, :] * (h[pts_i] - h_ref)[:, None]
+        quick = fit_algebraic(p)  # cheap screening before the robust geometric fit
+        if not (np.isfinite(quick.r) and r_min / 2 <= quick.r <= 2 * r_max):
+            continue
         try:
             c, inl = fit_robust(p)
         except (ValueError, np.linalg.LinAlgError):
@@ -191,7 +216,18 @@ def fit_trunk_circles(xy: np.ndarray, labels: np.ndarray, n_labels: int, cfg: Co
     if not out:
         return StemMap.empty()
     a = np.array(out)
-    return merge_duplicates(StemMap(a[:, :2], a[:, 2], a[:, 3].astype(int), a[:, 4]))
+    return reject_rough_fits(merge_duplicates(StemMap(a[:, :2], a[:, 2], a[:, 3].astype(int), a[:, 4])))
+
+
+def reject_rough_fits(sm: StemMap, k: float = 2.5, max_rel: float = 0.25) -> StemMap:
+    """Circle fits much rougher than the station's typical trunk fit (its range noise and bark,
+    estimated as the median RMS over the stems) are branches, shrubs or mixed pixels, as are
+    fits whose RMS residual exceeds ``max_rel`` of the radius."""
+    if len(sm) == 0:
+        return sm
+    typical = float(np.median(sm.rmse))
+    keep = (sm.rmse <= k * max(typical, 1e-3)) & (sm.rmse <= max_rel * sm.radii)
+    return StemMap(sm.centres[keep], sm.radii[keep], sm.support[keep], sm.rmse[keep])
 
 
 def merge_duplicates(sm: StemMap) -> StemMap:
@@ -219,13 +255,13 @@ def station_map(xyz: np.ndarray, hag: np.ndarray, cfg: Config | None = None,
     """
     cfg = cfg or Config()
     m = trunk_band(hag, *band)
-    xy = xyz[m, :2]
-    R = np.hypot(xy[:, 0], xy[:, 1])
-    xy = xy[R >= MIN_RANGE_M]
+    xy, h = xyz[m, :2], hag[m]
+    near = np.hypot(xy[:, 0], xy[:, 1]) >= MIN_RANGE_M
+    xy, h = xy[near], h[near]
     if len(xy) < 20:
         return StemMap.empty()
     grid = polar_histogram(xy, cfg)
     trunk_bins = suppress_diffuse_density(grid)
     lab, n = trunk_patches(trunk_bins)
     point_lab = np.where(grid.ir >= 0, lab[np.clip(grid.ir, 0, None), grid.it], 0)
-    return fit_trunk_circles(xy, point_lab, n, cfg)
+    return fit_trunk_circles(xy, point_lab, n, cfg, h=h)
