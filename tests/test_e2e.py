@@ -1,0 +1,94 @@
+"""End-to-end: simulated slope plots through the CLI, and the real scan.
+
+The realistic-density runs are slow (about a minute each) and marked so; CI runs them all.
+"""
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stemmap.cli import app
+from stemmap.sim import simulate
+from conftest import REAL_LAZ
+
+runner = CliRunner()
+
+
+def cli(*args):
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def read_csv(p):
+    with open(p, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def station_errors(stations_csv, truth_csv):
+    """Translation (m) and heading (deg) error of every station against the truth matrices."""
+    def mats(p):
+        out = []
+        for r in read_csv(p):
+            out.append(np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)]))
+        return out
+    est, tru = mats(stations_csv), mats(truth_csv)
+    dt, dyaw = [], []
+    for E, T in zip(est, tru):
+        D = np.linalg.inv(T) @ E
+        dt.append(np.linalg.norm(D[:3, 3]))
+        dyaw.append(abs(np.degrees(np.arctan2(D[1, 0], D[0, 0]))))
+    return np.array(dt), np.array(dyaw)
+
+
+def test_two_stations_sharing_only_five_trees(tmp_path):
+    sim = tmp_path / "sim"
+    simulate("tls-flat", sim, seed=0, plot=1, station_xy=[(-4, 0), (4, 0)], max_range_m=10, angular_step_deg=0.5)
+    from stemmap.sim import shared_trees
+    assert len(shared_trees(sim, "station_01", "station_02", min_points_bh=10)) == 5
+    cli("register", sim / "station_01.laz", sim / "station_02.laz", "-o", tmp_path / "reg", "--quiet")
+    dt, dyaw = station_errors(tmp_path / "reg" / "stations.csv", sim / "truth_stations.csv")
+    assert dt.max() < 0.03 and dyaw.max() < 0.1
+
+
+def test_stations_without_common_trees_fail_clearly(tmp_path):
+    sim = tmp_path / "sim"
+    simulate("tls-flat", sim, seed=0, plot=1, station_xy=[(-12, 0), (12, 0)], max_range_m=8, angular_step_deg=0.5)
+    r = runner.invoke(app, ["register", str(sim / "station_01.laz"), str(sim / "station_02.laz"), "-o", str(tmp_path / "reg"), "--quiet"])
+    assert r.exit_code != 0 and r.output.startswith("error:") and "station_02" in r.output
+    assert not (tmp_path / "reg").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,plot", [(1, 2)])
+def test_slope_plot_inventory_meets_targets(tmp_path, seed, plot):
+    sim = tmp_path / "sim"
+    simulate("tls-slope", sim, seed=seed, plot=plot)
+    out = tmp_path / "inv"
+    stations = sorted(sim.glob("station_??.laz"))
+    cli("inventory", *stations, "-o", out, "--quiet")
+    dt, dyaw = station_errors(out / "stations.csv", sim / "truth_stations.csv")
+    assert dt.max() <= 0.01 and dyaw.max() <= 0.05
+    cli("evaluate", out / "trees.csv", "--reference", sim / "truth_trees.csv", "-o", tmp_path / "ev",
+        "--stations", sim / "truth_stations.csv", "--max-distance", 15, "--min-dbh", 10)
+    ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    s = ev.get("summary", ev)
+    assert s["detection_rate"] >= 0.98
+    assert s["commission_rate"] <= 0.02
+    assert s["dbh_rmse_cm"] <= 1.0
+    for f in ("trees.csv", "summary.json", "cloud.laz", "report.html", "stations.csv"):
+        assert (out / f).exists()
+
+
+@pytest.mark.slow
+def test_real_scan_finds_its_stems(tmp_path):
+    out = tmp_path / "pine"
+    cli("inventory", REAL_LAZ, "-o", out, "--quiet")
+    trees = read_csv(out / "trees.csv")
+    dbh = np.array([float(t["dbh_cm"]) for t in trees])
+    h = np.array([float(t["height_m"]) for t in trees if t["height_m"]])
+    assert 17 <= len(trees) <= 22
+    assert np.all((dbh > 8) & (dbh < 45))
+    assert len(h) >= len(trees) - 2 and np.median(h) > 10 and h.max() < 25
