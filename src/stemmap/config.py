@@ -50,6 +50,9 @@ class MeasureConfig(_Section):
     dbh_slice_m: float = Field(0.1, gt=0, description="half-thickness of the slice for the DBH circle fit, m")
     outlier_sigma: float = Field(2.5, gt=0, description="circle-fit outlier rejection threshold, multiples of σ")
     taper_step_m: float = Field(0.5, gt=0, description="vertical spacing of the diameters that define the taper, m")
+    track_step_m: float = Field(0.25, gt=0, description="vertical spacing of the thin slices that follow the stem axis, m")
+    crown_gap_m: float = Field(0.15, gt=0, description="crown base: points farther than this beyond the stem surface count as branches/crown, m")
+    crown_fraction: float = Field(0.5, gt=0, lt=1, description="crown base: the branch fraction of a slice's points that marks the crown, 0..1")
 
 
 class RegisterConfig(_Section):

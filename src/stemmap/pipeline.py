@@ -134,11 +134,9 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 ground = fit_ground(xyz, cfg.terrain)
                 hag = ground.height_above(xyz)
             with steps.step("Detecting stems"):
-                candidates = detect_stems(xyz, hag, cfg.stems)
+                candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
             with steps.step("Measuring stems", total=len(candidates)) as advance:
-                trees = measure_stems(xyz, ground, candidates, cfg, progress=advance)
-            if not trees:
-                raise NoTreesError(f"{cloud.source}: {len(candidates)} stem candidate(s) found, none could be measured")
+                trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance)
             area = (np.pi * plot.radius_m ** 2) if (plot and plot.radius_m) else scanned_area_m2(xyz)
             summary = {
                 "version": __version__, "n_trees": len(trees), "plot": plot_figures(trees, area),

@@ -16,6 +16,8 @@ The steps, after the usual TLS trunk-detection recipe (slice, filter, cluster, f
    radius in [min_dbh, max_dbh], arc coverage, vertical continuity (a consistent circle in
    the sub-slices), small residual relative to the radius and an empty inside (a bushy blob
    has points inside its best circle, a trunk cannot).
+6. ``reject_rough`` — a residual far above the cloud's own noise level (the median residual of
+   all candidates) marks the front of a shrub.
 """
 from __future__ import annotations
 
@@ -28,12 +30,13 @@ from scipy.spatial import cKDTree
 
 from ..config import StemsConfig
 from ..errors import NoTreesError
-from ..geometry.circle import fit_ransac, fit_robust, residuals
+from ..geometry.circle import Circle, arc_coverage_deg, residuals
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
 MAX_REL_RMSE = 0.2  # a fit residual beyond 20 % of the radius is a blob, not a trunk
-MAX_INSIDE_FRACTION = 0.15  # points well inside the circle, relative to the inliers
+MAX_INSIDE_FRACTION = 0.01  # slice points deep inside the circle (< 0.6 r), relative to the
+# inliers: a trunk is opaque, a bush's front (which can look like an arc) has depth behind it
 
 
 @dataclass
@@ -135,25 +138,138 @@ def euclidean_clusters(xyz: np.ndarray, distance: float) -> tuple[int, np.ndarra
     return connected_components(g, directed=False)
 
 
+def ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
+                      rng: np.random.Generator, iterations: int = 300, top: int = 1) -> list:
+    """Step 5a: RANSAC for an OPAQUE circle: score = the MSAC support (Σ 1 − (e/band)² over the
+    points within ``band``; a tight fit beats a loose one through more points) minus
+    twice the points well inside it (a trunk hides its inside; a large circle threaded
+    through a cluster of twigs or a shrub does not). Half the 3-point hypotheses are drawn
+    from a point's 40 nearest neighbours, so small stems beside big clutter are tried too.
+    Returns up to ``top`` distinct best circles, each refined by geometric least squares on
+    its band (Gauss–Newton), with the band mask: [(circle, mask), ...]."""
+    n = len(xy)
+    if n < 3:
+        return []
+    k = min(40, n)
+    _, nb = cKDTree(xy).query(xy, k=k)
+    nb = nb.reshape(n, k)
+    i0 = rng.integers(0, n, iterations)
+    loc = rng.random(iterations) < 0.5
+    j = np.where(loc[:, None], nb[i0][np.arange(iterations)[:, None], rng.integers(1, k, (iterations, 2))],
+                 rng.integers(0, n, (iterations, 2)))
+    a, b, c = xy[i0], xy[j[:, 0]], xy[j[:, 1]]
+    d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    a2, b2, c2 = (a ** 2).sum(1), (b ** 2).sum(1), (c ** 2).sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
+        uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
+    r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    ok = (np.abs(d) > 1e-12) & np.isfinite(r) & (r >= r_lo) & (r <= r_hi)
+    if not ok.any():
+        return []
+    ux, uy, r = ux[ok], uy[ok], r[ok]
+    score = np.empty(len(r))
+    for s0 in range(0, len(r), 64):  # chunks bound the memory
+        dist = np.hypot(xy[None, :, 0] - ux[s0:s0 + 64, None], xy[None, :, 1] - uy[s0:s0 + 64, None])
+        rr = r[s0:s0 + 64, None]
+        e = (dist - rr) / band
+        inner = np.maximum(0.7 * rr - band, 0.5 * rr)
+        score[s0:s0 + 64] = np.clip(1 - e * e, 0, None).sum(1) - 2 * (dist < inner).sum(1)
+    out = []
+    taken: list[tuple[float, float, float]] = []
+    for best in np.argsort(-score):
+        if len(out) >= top or score[best] <= 0:
+            break
+        if any(np.hypot(ux[best] - x, uy[best] - y) < 0.5 * max(r[best], rr) for x, y, rr in taken):
+            continue  # the same circle again
+        taken.append((ux[best], uy[best], r[best]))
+        inl = np.abs(residuals(xy, ux[best], uy[best], r[best])) <= band
+        if inl.sum() < 3:
+            continue
+        circ = refine_circle(xy, (ux[best], uy[best], r[best]), band, 3.0, iterations=4)
+        if circ is None:
+            continue
+        inl = np.abs(residuals(xy, circ.cx, circ.cy, circ.r)) <= band
+        circ.n = int(inl.sum())
+        if r_lo <= circ.r <= r_hi:
+            out.append((circ, inl))
+    return out
+
+
+def opaque_ransac(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
+                  rng: np.random.Generator, iterations: int = 300) -> tuple[Circle | None, np.ndarray]:
+    """The best opaque circle (see ``ransac_hypotheses``) and its band mask."""
+    hyp = ransac_hypotheses(xy, band, r_lo, r_hi, rng, iterations, top=1)
+    return hyp[0] if hyp else (None, np.zeros(len(xy), bool))
+
+
+def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float, k: float,
+                  iterations: int = 8, min_sigma: float = 0.002, k_out: float | None = None) -> Circle | None:
+    """Geometric circle fit from a start circle: Gauss–Newton on the orthogonal distances with
+    the analytic Jacobian, points beyond k·σ (MAD) rejected at every iteration, the first
+    inliers those within ``band`` of the start. Cheap enough for every tracking slice.
+    ``k_out`` (default k) bounds the outward residuals separately: mixed pixels and footprint
+    blooming at the silhouette lie outside the bark, never inside."""
+    cx, cy, r = start
+    inl = np.abs(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r) <= band
+    for _ in range(iterations):
+        if inl.sum() < 5:
+            return None
+        q = xy[inl]
+        dx, dy = q[:, 0] - cx, q[:, 1] - cy
+        d = np.maximum(np.hypot(dx, dy), 1e-9)
+        e = d - r
+        J = np.column_stack([-dx / d, -dy / d, -np.ones(len(q))])
+        try:
+            step = np.linalg.solve(J.T @ J + 1e-12 * np.eye(3), -J.T @ e)
+        except np.linalg.LinAlgError:
+            return None
+        cx, cy, r = cx + step[0], cy + step[1], abs(r + step[2])
+        e_all = np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r
+        med = np.median(e_all[inl])
+        sigma = max(1.4826 * np.median(np.abs(e_all[inl] - med)), min_sigma)
+        new = (e_all >= med - k * sigma) & (e_all <= med + (k if k_out is None else k_out) * sigma)
+        if np.array_equal(new, inl) and np.abs(step).max() < 1e-5:
+            break
+        inl = new
+    if inl.sum() < 5:
+        return None
+    e = np.hypot(xy[inl, 0] - cx, xy[inl, 1] - cy) - r
+    return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(inl.sum()),
+                  arc_coverage_deg(xy[inl], cx, cy))
+
+
 def _sub_slice_circles(pts: np.ndarray, z_edges: np.ndarray, r_lo: float, r_hi: float,
-                       k: float) -> list:
-    """Robust circle per sub-slice of ``pts`` (None where it fails the shape checks)."""
+                       band: float, rng: np.random.Generator, start: Circle, k: float = 2.5) -> list:
+    """Circle per sub-slice of ``pts``: refined from the cluster's circle, or by opaque RANSAC
+    when that fails; None where it fails the shape checks."""
     out = []
     for z0, z1 in zip(z_edges[:-1], z_edges[1:]):
         p = pts[(pts[:, 2] >= z0) & (pts[:, 2] < z1), :2]
         if len(p) < 6:
             out.append(None)
             continue
-        c, inl = fit_robust(p, k=k)
-        ok = (r_lo <= c.r <= r_hi and c.n >= 5 and c.rmse <= MAX_REL_RMSE * c.r
+        c = refine_circle(p, (start.cx, start.cy, start.r), 2 * band, k)
+        if c is None or not r_lo <= c.r <= r_hi:
+            c0, _ = opaque_ransac(p, band, r_lo, r_hi, rng, iterations=100)
+            c = refine_circle(p, (c0.cx, c0.cy, c0.r), 2 * band, k) if c0 is not None else None
+        ok = (c is not None and r_lo <= c.r <= r_hi and c.n >= 5 and c.rmse <= MAX_REL_RMSE * c.r
               and c.arc_deg >= 0.75 * MIN_ARC_DEG)
         out.append(c if ok else None)
     return out
 
 
 def stem_circles(pts: np.ndarray, hag: np.ndarray, cfg: StemsConfig, spacing: float,
-                 min_points: int, rng: np.random.Generator, max_stems: int = 8) -> list[StemCandidate]:
-    """Step 5: stem-shaped circles of one cluster, extracted one after another by RANSAC."""
+                 min_points: int, rng: np.random.Generator, everything: tuple | None = None,
+                 max_stems: int = 8) -> list[StemCandidate]:
+    """Step 5: stem-shaped circles of one cluster, extracted one after another by RANSAC.
+
+    ``everything``: (points, 2D KD-tree) of the whole unfiltered slice, for the empty-inside
+    check (defaults to the cluster's own points).
+    """
+    if everything is None:
+        everything = (pts, cKDTree(pts[:, :2]))
+    all_pts, all_tree = everything
     r_lo = 0.7 * cfg.min_dbh_cm / 200.0  # 30 % slack: the slice is rough; measure decides
     r_hi = 1.2 * cfg.max_dbh_cm / 200.0
     band = float(np.clip(1.5 * spacing, 0.015, 0.04))  # RANSAC inlier band, m
@@ -162,52 +278,57 @@ def stem_circles(pts: np.ndarray, hag: np.ndarray, cfg: StemsConfig, spacing: fl
     h_pts = np.column_stack([pts[:, :2], hag])
     left = np.ones(len(pts), bool)
     found: list[StemCandidate] = []
-    misses = 0
-    while left.sum() >= min_points and len(found) < max_stems and misses < 3:
+    while left.sum() >= min_points and len(found) < max_stems:
         idx = np.flatnonzero(left)
-        c0, inl0 = fit_ransac(pts[idx, :2], band, r_lo, r_hi, iterations=300, rng=rng)
-        if c0 is None or inl0.sum() < min_points:
-            break
-        # points near the RANSAC circle, with room for a leaning stem across the slice
-        e = np.abs(residuals(pts[idx, :2], c0.cx, c0.cy, c0.r))
-        near = idx[e <= 2 * band + lean_slack]
-        left[idx[inl0]] = False
-        subs = _sub_slice_circles(h_pts[near], edges, r_lo, r_hi, k=2.5)
-        good = [c for c in subs if c is not None]
-        if len(good) < max(2, SUB_SLICES - 1):
-            misses += 1
-            continue
-        radii = np.array([c.r for c in good])
-        if radii.max() - radii.min() > 0.25 * np.median(radii) + 0.01:
-            misses += 1
-            continue
-        cx = float(np.median([c.cx for c in good]))
-        cy = float(np.median([c.cy for c in good]))
-        r = float(np.median(radii))
-        n_inl = int(sum(c.n for c in good))
-        rmse = float(np.sqrt(np.mean([c.rmse ** 2 for c in good])))
-        # empty inside: points of the cluster well within the circle (per sub-slice centre)
-        inside = 0
-        for c, (z0, z1) in zip(subs, zip(edges[:-1], edges[1:])):
-            if c is None:
+        stem = None
+        # the best few distinct circles: a shrub's circle may outscore the trunk beside it
+        for c0, inl0 in ransac_hypotheses(pts[idx, :2], band, r_lo, r_hi, rng, 300, top=8):
+            if inl0.sum() < min_points:
                 continue
-            m = (h_pts[:, 2] >= z0) & (h_pts[:, 2] < z1)
-            d = np.hypot(pts[m, 0] - c.cx, pts[m, 1] - c.cy)
-            inside += int((d < c.r - max(3 * c.rmse, 0.3 * c.r)).sum())
-        if n_inl < min_points or inside > MAX_INSIDE_FRACTION * n_inl:
-            misses += 1
-            continue
-        arc = max(c.arc_deg for c in good)
-        if arc < MIN_ARC_DEG:
-            misses += 1
-            continue
-        found.append(StemCandidate(cx, cy, r, n_inl, rmse, float(arc), spacing,
-                                   [c.r if c is not None else float("nan") for c in subs]))
+            stem = _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi,
+                               min_points, spacing, rng, all_pts, all_tree)
+            if stem is not None:
+                break
+        if stem is None:
+            break
+        found.append(stem)
         # the whole trunk ring is used up, not only the RANSAC inliers
-        d_all = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)
-        left &= d_all > r + 2 * band + lean_slack
-        misses = 0
+        d_all = np.hypot(pts[:, 0] - stem.x, pts[:, 1] - stem.y)
+        left &= d_all > stem.radius_m + 2 * band + lean_slack
     return found
+
+
+def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_points, spacing,
+                rng, all_pts, all_tree) -> StemCandidate | None:
+    """Step 5b: is the RANSAC circle ``c0`` a trunk? Consistent circles in the sub-slices,
+    enough inliers, an empty inside and enough arc."""
+    # points near the RANSAC circle, with room for a leaning stem across the slice
+    e = np.abs(residuals(h_pts[idx, :2], c0.cx, c0.cy, c0.r))
+    near = idx[e <= 2 * band + lean_slack]
+    sub_lo, sub_hi = max(r_lo, 0.7 * c0.r), min(r_hi, 1.3 * c0.r + 0.01)
+    subs = _sub_slice_circles(h_pts[near], edges, sub_lo, sub_hi, band, rng, c0)
+    good = [c for c in subs if c is not None]
+    if len(good) < max(2, SUB_SLICES - 1):
+        return None
+    radii = np.array([c.r for c in good])
+    if radii.max() - radii.min() > 0.35 * np.median(radii) + 0.01:  # partial arcs: loose radii
+        return None
+    n_inl = int(sum(c.n for c in good))
+    # empty inside: slice points well within the circle (per sub-slice centre)
+    inside = 0
+    for c, (z0, z1) in zip(subs, zip(edges[:-1], edges[1:])):
+        if c is not None:
+            q = all_pts[all_tree.query_ball_point([c.cx, c.cy], 0.6 * c.r)]
+            inside += int(((q[:, 2] >= z0) & (q[:, 2] < z1)).sum())
+    if n_inl < min_points or inside > max(2, MAX_INSIDE_FRACTION * n_inl):
+        return None
+    arc = max(c.arc_deg for c in good)
+    if arc < MIN_ARC_DEG:
+        return None
+    return StemCandidate(float(np.median([c.cx for c in good])), float(np.median([c.cy for c in good])),
+                         float(np.median(radii)), n_inl,
+                         float(np.sqrt(np.mean([c.rmse ** 2 for c in good]))), float(arc), spacing,
+                         [c.r if c is not None else float("nan") for c in subs])
 
 
 def detect_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
@@ -237,6 +358,7 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
     voxel, dist, min_points = auto_sizes(spacing, cfg)
     vox, _ = voxel_downsample(pts, voxel)
     spacing_v = slice_spacing(vox)
+    everything = (vox, cKDTree(vox[:, :2]))
     vert = vertical_surface_mask(vox)
     vox = vox[vert]
     n_cl, labels = euclidean_clusters(vox, dist)
@@ -253,9 +375,21 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
         ext = np.ptp(p[:, :2], axis=0).max()
         if ext < 0.7 * cfg.min_dbh_cm / 200.0:  # narrower than the smallest stem's radius
             continue
+        if np.ptp(p[:, 2]) < 0.5 * (cfg.slice_high_m - cfg.slice_low_m):  # a twig, not a trunk
+            continue
         found += stem_circles(np.column_stack([p[:, :2], p[:, 2]]), p[:, 2], cfg,
-                              max(spacing_v, voxel), min_points, rng)
-    return found, stats
+                              max(spacing_v, voxel), min_points, rng, everything)
+    return reject_rough(found), stats
+
+
+def reject_rough(cands: list[StemCandidate], factor: float = 2.5, min_count: int = 5) -> list[StemCandidate]:
+    """Step 6: bark is as smooth as the scanner's noise; a circle whose residual exceeds
+    ``factor`` times the median residual of all candidates (the cloud's own noise level, when
+    there are at least ``min_count`` of them) is the front of a shrub or a crown, not a trunk."""
+    if len(cands) < min_count:
+        return cands
+    noise = float(np.median([c.rmse_m for c in cands]))
+    return [c for c in cands if c.rmse_m <= factor * noise]
 
 
 def _no_trees_reason(s: SliceStats, cfg: StemsConfig) -> str:

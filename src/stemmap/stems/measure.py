@@ -1,0 +1,597 @@
+"""Stem measurement: axis, DBH, height, crown base, taper and volume of every detected stem.
+
+The steps for each stem candidate (heights are above the LOCAL ground at the stem centre):
+
+1. ``track_stem`` — thin horizontal slices every ``track_step_m`` up and down from the
+   detection circle; in each a RANSAC circle near the predicted centre, refined by the robust
+   fit, accepted when its radius, centre, arc and residual are consistent with the stem.
+2. ``fit_axis`` — a robust 3D line through the slice centres (the lean).
+3. ``measure_dbh`` — the slab of half-thickness ``dbh_slice_m`` PERPENDICULAR to the axis at
+   ``breast_height_m``, projected onto the plane normal to the axis; RANSAC (which drops
+   branches and shrubs), then the robust circle fit (algebraic start, geometric least squares,
+   rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming).
+4. ``assign_crowns`` — every point above breast height goes to the nearest stem axis within
+   a reach that grows with height; a canopy-height raster with isolated spikes removed gives
+   each tree's height and whether its top was seen.
+5. ``crown_base`` — scanning upward, the lowest height where the points beyond
+   r + ``crown_gap_m`` from the axis persistently make up ``crown_fraction`` of the slice.
+6. ``stem_volume`` — Smalian sections through the measured diameters, extrapolated to the
+   top with a fitted taper exponent.
+7. ``remove_duplicates`` — two candidates with overlapping circles at breast height are one
+   stem; the better one is kept.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..config import Config
+from ..errors import NoTreesError
+from ..geometry.circle import Circle, fit_robust
+from ..inventory import Tree
+from .detect import StemCandidate, opaque_ransac, refine_circle
+
+LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
+MIN_ARC_DEG = 60.0
+MISSES_TO_STOP = 3  # consecutive failed slices that end the tracking
+COLUMN_REACH_M = 1.0  # points within r + this of the stem centre are the stem's column
+DBH_K_OUT = 2.0  # DBH fit: outward residuals beyond this many σ are rejected (mixed pixels)
+DBH_OFFSETS_M = np.array([-0.2, 0.0, 0.2, 0.4, 0.6])  # slabs for the DBH line, m from breast height
+CROWN_NEAR_M = 1.0  # crown base: the tree's own branches within this of the bark, m (farther
+# away a neighbour's crown may reach in)
+TOP_REACH_M = 1.5  # the highest point of a tree lies within this of its axis, m
+CROWN_SECTORS = 8  # crown base: branches must show in at least half of these azimuth sectors
+
+
+@dataclass
+class StemSlice:
+    """A circle fitted in a thin horizontal slice; h above the local ground, x, y centre."""
+    h: float
+    x: float
+    y: float
+    r: float
+    rmse: float
+    arc_deg: float
+    n: int
+
+
+@dataclass
+class StemAxis:
+    """x(h) = x0 + bx·h, y(h) = y0 + by·h (h above the local ground z0); frozen above h_top."""
+    x0: float
+    y0: float
+    bx: float
+    by: float
+    z0: float
+    h_top: float
+
+    def xy(self, h) -> np.ndarray:
+        h = np.minimum(np.asarray(h, float), self.h_top)
+        return np.stack([self.x0 + self.bx * h, self.y0 + self.by * h], axis=-1)
+
+    @property
+    def direction(self) -> np.ndarray:
+        u = np.array([self.bx, self.by, 1.0])
+        return u / np.linalg.norm(u)
+
+    @property
+    def lean_deg(self) -> float:
+        return float(np.degrees(np.arctan(np.hypot(self.bx, self.by))))
+
+
+@dataclass
+class StemMeasurement:
+    """Everything measured on one stem before it becomes a Tree row."""
+    axis: StemAxis
+    dbh: Circle  # in the plane normal to the axis; cx, cy are the x, y at breast height
+    slices: list[StemSlice]
+    agreement_cm: float  # spread of the diameters of the slices around breast height
+    height_m: float | None = None
+    top_visible: bool | None = None
+    crown_base_m: float | None = None
+    volume_m3: float | None = None
+    quality: float = 0.0
+    column: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+
+
+class ColumnIndex:
+    """Points binned on a planimetric grid: the points of a vertical column in O(column)."""
+
+    def __init__(self, xy: np.ndarray, cell: float = 0.5):
+        self.cell = cell
+        self.lo = xy.min(axis=0) if len(xy) else np.zeros(2)
+        ij = np.floor((xy - self.lo) / cell).astype(np.int64)
+        self.ny = int(ij[:, 1].max()) + 1 if len(xy) else 1
+        key = ij[:, 0] * self.ny + ij[:, 1]
+        self.order = np.argsort(key)
+        self.keys, self.start, counts = np.unique(key[self.order], return_index=True, return_counts=True)
+        self.end = self.start + counts
+        self.xy = xy
+
+    def query(self, x: float, y: float, radius: float) -> np.ndarray:
+        """Indices of the points within ``radius`` of (x, y)."""
+        i0, j0 = np.floor((np.array([x, y]) - radius - self.lo) / self.cell).astype(int)
+        i1, j1 = np.floor((np.array([x, y]) + radius - self.lo) / self.cell).astype(int)
+        ii, jj = np.meshgrid(np.arange(max(i0, 0), i1 + 1), np.arange(max(j0, 0), min(j1, self.ny - 1) + 1), indexing="ij")
+        want = (ii * self.ny + jj).ravel()
+        pos = np.searchsorted(self.keys, want)
+        valid = pos < len(self.keys)
+        pos = pos[valid][self.keys[pos[valid]] == want[valid]]
+        if not len(pos):
+            return np.zeros(0, np.int64)
+        idx = np.concatenate([self.order[self.start[p]:self.end[p]] for p in pos])
+        d = np.hypot(self.xy[idx, 0] - x, self.xy[idx, 1] - y)
+        return idx[d <= radius]
+
+
+def _fit_stem_circle(xy: np.ndarray, r_lo: float, r_hi: float, band: float, k: float,
+                     rng: np.random.Generator, start: tuple[float, float, float] | None = None) -> Circle | None:
+    """Circle of a stem slice: refined from the predicted ``start`` circle when given and
+    plausible, else opaque RANSAC (drops branches, shrubs, neighbours) and the refinement."""
+    if len(xy) < 6:
+        return None
+    if start is not None:
+        c = refine_circle(xy, start, band, k)
+        if c is not None and r_lo <= c.r <= r_hi:
+            return c
+    c0, _ = opaque_ransac(xy, band, r_lo, r_hi, rng, iterations=100)
+    if c0 is None:
+        return None
+    c = refine_circle(xy, (c0.cx, c0.cy, c0.r), band, k)
+    return c if c is not None and r_lo <= c.r <= r_hi else None
+
+
+def track_stem(p: np.ndarray, h: np.ndarray, cand: StemCandidate, cfg: Config, band: float,
+               rng: np.random.Generator, h_max: float) -> list[StemSlice]:
+    """Step 1: circles of thin slices following the stem up and down from the detection slice.
+
+    ``p``, ``h``: the column's points and their heights above the local ground at the stem.
+    """
+    m = cfg.measure
+    order = np.argsort(h)
+    hs, ps = h[order], p[order]
+    half = max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m))
+    h_start = 0.5 * (cfg.stems.slice_low_m + cfg.stems.slice_high_m)
+    start = StemSlice(h_start, cand.x, cand.y, cand.radius_m, cand.rmse_m, cand.arc_deg, cand.n_points)
+    out = [start]
+    for direction in (+1, -1):
+        track = [start]
+        misses = 0
+        hk = h_start
+        while misses < MISSES_TO_STOP:
+            hk += direction * m.track_step_m
+            if hk < LOWEST_SLICE_M or hk > h_max:
+                break
+            last = track[-1]
+            if len(track) >= 3:  # predict along the recent centres (lean, sweep)
+                H = np.array([s.h for s in track[-4:]])
+                H = H - H.mean()
+                bx = float(H @ [s.x for s in track[-4:]]) / float(H @ H)
+                by = float(H @ [s.y for s in track[-4:]]) / float(H @ H)
+            else:
+                bx = by = 0.0
+            px, py = last.x + bx * (hk - last.h), last.y + by * (hk - last.h)
+            margin = max(0.05, 0.3 * last.r) + 0.1 * abs(hk - last.h)
+            q = ps[np.searchsorted(hs, hk - half):np.searchsorted(hs, hk + half), :2]
+            q = q[np.hypot(q[:, 0] - px, q[:, 1] - py) <= 1.3 * last.r + margin]
+            # the stem narrows upward (a whorl must not pass for a thicker stem) and may widen
+            # downward (butt swell)
+            recent = float(np.median([s.r for s in track[-3:]]))
+            r_hi = 1.1 * recent + 0.005 if direction > 0 else 1.5 * last.r + 0.01
+            c = _fit_stem_circle(q, 0.6 * last.r, r_hi, band, m.outlier_sigma, rng, (px, py, recent))
+            ok = (c is not None and c.n >= 6 and c.arc_deg >= MIN_ARC_DEG and c.rmse <= 0.2 * c.r
+                  and np.hypot(c.cx - px, c.cy - py) <= margin)
+            if ok:
+                track.append(StemSlice(hk, c.cx, c.cy, c.r, c.rmse, c.arc_deg, c.n))
+                misses = 0
+            else:
+                misses += 1
+        out += track[1:]
+    return sorted(out, key=lambda s: s.h)
+
+
+def fit_axis(slices: list[StemSlice], z0: float, h_range: tuple[float, float] | None = None) -> StemAxis:
+    """Step 2: robust straight line x(h), y(h) through the slice centres (3·MAD rejection)."""
+    s = [q for q in slices if h_range is None or h_range[0] <= q.h <= h_range[1]]
+    if len(s) < 3:
+        s = slices
+    H = np.array([q.h for q in s])
+    X = np.array([q.x for q in s])
+    Y = np.array([q.y for q in s])
+    h_top = max(q.h for q in slices)
+    if len(s) < 3 or np.ptp(H) < 0.5:
+        return StemAxis(float(np.median(X)), float(np.median(Y)), 0.0, 0.0, z0, h_top)
+    keep = np.ones(len(H), bool)
+    for _ in range(3):
+        A = np.column_stack([np.ones(keep.sum()), H[keep]])
+        (x0, bx), *_ = np.linalg.lstsq(A, X[keep], rcond=None)
+        (y0, by), *_ = np.linalg.lstsq(A, Y[keep], rcond=None)
+        e = np.hypot(X - x0 - bx * H, Y - y0 - by * H)
+        tol = max(3 * 1.4826 * np.median(e[keep]), 0.01)
+        new = e <= tol
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return StemAxis(float(x0), float(y0), float(bx), float(by), z0, h_top)
+
+
+def perpendicular_slab(p: np.ndarray, axis: StemAxis, h: float, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points within ``half`` of the plane normal to the axis at height h, in that plane's 2D
+    coordinates; returns (uv, centre3d, basis (2, 3))."""
+    u = axis.direction
+    c3 = np.array([*axis.xy(h), axis.z0 + h])
+    e1 = np.cross([0.0, 1.0, 0.0], u)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    d = p - c3
+    t = d @ u
+    sel = np.abs(t) <= half
+    return np.column_stack([d[sel] @ e1, d[sel] @ e2]), c3, np.stack([e1, e2])
+
+
+def measure_dbh(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, band: float,
+                rng: np.random.Generator, h: float | None = None) -> Circle | None:
+    """Step 3: the circle in the slab perpendicular to the axis at breast height (or ``h``).
+
+    The returned circle's cx, cy are the planimetric stem centre at that height.
+    """
+    m = cfg.measure
+    h = m.breast_height_m if h is None else h
+    uv, c3, E = perpendicular_slab(p, axis, h, m.dbh_slice_m)
+    uv = uv[np.hypot(uv[:, 0], uv[:, 1]) <= 1.4 * r_guess + 0.05]
+    # the radius stays near the tracked one: a shrub touching the bark must not widen it
+    c = _fit_stem_circle(uv, 0.75 * r_guess, 1.2 * r_guess + 0.005, band, m.outlier_sigma, rng,
+                         (0.0, 0.0, r_guess))
+    if c is None:
+        return None
+    # the final fit: algebraic start, geometric least squares, k·σ rejection
+    near = uv[np.abs(np.hypot(uv[:, 0] - c.cx, uv[:, 1] - c.cy) - c.r) <= max(2 * band, 3 * c.rmse)]
+    if len(near) >= 6:
+        c2, _ = fit_robust(near, k=m.outlier_sigma)
+        c2 = refine_circle(near, (c2.cx, c2.cy, c2.r), 2 * band, m.outlier_sigma, k_out=DBH_K_OUT) or c2
+        if abs(c2.r - c.r) <= max(0.1 * c.r, 0.01) and np.hypot(c2.cx - c.cx, c2.cy - c.cy) <= 0.1 * c.r + 0.01:
+            c = c2
+    if c.arc_deg < MIN_ARC_DEG * 0.75:
+        return None
+    # opaque: a trunk hides its inside (a sapling inside its foliage, a shrub do not)
+    inside = int((np.hypot(uv[:, 0] - c.cx, uv[:, 1] - c.cy) < 0.6 * c.r).sum())
+    if inside > max(2, 0.05 * c.n):
+        return None
+    centre = c3 + c.cx * E[0] + c.cy * E[1]
+    u = axis.direction
+    centre = centre + u * ((c3[2] - centre[2]) / u[2])  # back onto the horizontal plane at h
+    return Circle(float(centre[0]), float(centre[1]), c.r, c.rmse, c.n, c.arc_deg)
+
+
+def dbh_along_stem(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, band: float,
+                   rng: np.random.Generator) -> tuple[Circle | None, float]:
+    """Step 3b: DBH from perpendicular slabs at breast height and 0.2–0.6 m around it: a
+    Theil–Sen line r(h) through their radii, evaluated at breast height. A branch, a shrub
+    or a patch of mixed pixels spoils one or two slabs, not the line; the line's spread is the
+    diameter agreement (cm). Returns the breast-height circle with that radius."""
+    hb = cfg.measure.breast_height_m
+    hs = hb + DBH_OFFSETS_M
+    cs = [measure_dbh(p, axis, r_guess, cfg, band, rng, h) for h in hs]
+    ok = [i for i, c in enumerate(cs) if c is not None]
+    if not ok:
+        return None, float("nan")
+    H = hs[ok] - hb
+    R = np.array([cs[i].r for i in ok])
+    if len(ok) >= 3:
+        i, j = np.triu_indices(len(ok), 1)
+        slope = float(np.clip(np.median((R[j] - R[i]) / (H[j] - H[i])), -0.1, 0.02))
+    else:
+        slope = 0.0
+    r_bh = float(np.median(R - slope * H))
+    agreement = float(200 * np.sqrt(np.mean((R - r_bh - slope * H) ** 2))) if len(ok) >= 2 else float("nan")
+    ref = cs[int(np.argmin(np.abs(hs - hb)))]
+    if ref is None:  # centre from the nearest slab, moved along the axis
+        k = ok[int(np.argmin(np.abs(H)))]
+        ref = cs[k]
+        ref = Circle(ref.cx + axis.bx * (hb - hs[k]), ref.cy + axis.by * (hb - hs[k]), ref.r, ref.rmse, ref.n, ref.arc_deg)
+    return Circle(ref.cx, ref.cy, r_bh, ref.rmse, ref.n, ref.arc_deg), agreement
+
+
+def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
+                   k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest stem axis of each point (x, y, h) and the horizontal distance beyond the stem
+    surface; k nearest breast-height positions are the candidates."""
+    T = len(axes)
+    k = min(k, T)
+    base = np.array([a.xy(1.3) for a in axes])
+    _, cand = cKDTree(base).query(xyz_h[:, :2], k=k)
+    cand = cand.reshape(len(xyz_h), k)
+    par = np.array([[a.x0, a.y0, a.bx, a.by, a.h_top] for a in axes])
+    P = par[cand]  # (N, k, 5)
+    hh = np.minimum(xyz_h[:, 2:3], P[..., 4])
+    d = np.hypot(xyz_h[:, 0:1] - P[..., 0] - P[..., 2] * hh, xyz_h[:, 1:2] - P[..., 1] - P[..., 3] * hh)
+    d = d - radii[cand]
+    j = d.argmin(axis=1)
+    rows = np.arange(len(xyz_h))
+    return cand[rows, j], d[rows, j]
+
+
+def crown_reach(h: np.ndarray) -> np.ndarray:
+    """Largest horizontal distance of a crown point from its stem at height h: 1 m plus a
+    third of the height (crowns widen downward from the top; m)."""
+    return 1.0 + h / 3.0
+
+
+def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
+                  cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Step 4: tree heights and top visibility from a canopy-height raster.
+
+    The highest point of every raster cell (spikes — a lone return far above all neighbours —
+    removed) goes to the nearest stem axis; a tree's height is its highest cell within
+    ``TOP_REACH_M`` of the axis, above the local ground at the stem; its top is visible when
+    at least three of its returns lie within 1 m of that top."""
+    T = len(axes)
+    heights = np.full(T, np.nan)
+    visible = np.zeros(T, bool)
+    up = hag > cfg.measure.breast_height_m
+    if not up.any():
+        return heights, visible
+    q = xyz[up]
+    hq = hag[up]
+    ext = np.ptp(q[:, :2], axis=0)
+    cell = max(0.2, float(ext.max()) / 3000.0)
+    lo = q[:, :2].min(axis=0)
+    ij = np.floor((q[:, :2] - lo) / cell).astype(np.int64)
+    nx, ny = ij.max(axis=0) + 1
+    key = ij[:, 0] * ny + ij[:, 1]
+    top = np.full(nx * ny, -np.inf)
+    np.maximum.at(top, key, q[:, 2])
+    top_h = np.full(nx * ny, -np.inf)
+    np.maximum.at(top_h, key, hq)
+    near_top = q[:, 2] >= top[key] - 1.0
+    cnt = np.bincount(key[near_top], minlength=nx * ny)
+    # spike removal: a cell with ≤ 1 return near its top and > 1 m above every neighbour
+    grid = top.reshape(nx, ny)
+    fp = np.ones((3, 3), bool)
+    fp[1, 1] = False
+    neigh = ndimage.maximum_filter(np.where(np.isfinite(grid), grid, -1e9), footprint=fp, mode="constant", cval=-1e9)
+    spike = (cnt.reshape(nx, ny) <= 1) & (grid > neigh + 1.0)
+    grid = np.where(spike, -np.inf, grid)
+    occ = np.flatnonzero(np.isfinite(grid.ravel()))
+    if not len(occ):
+        return heights, visible
+    ci, cj = np.divmod(occ, ny)
+    cxy = lo + (np.column_stack([ci, cj]) + 0.5) * cell
+    z0 = np.array([a.z0 for a in axes])
+    # height of each cell's top: above the ground of the candidate tree (refined below)
+    zc = grid.ravel()[occ]
+    tree, dist = _axis_distance(np.column_stack([cxy, top_h[occ]]), axes, radii)
+    hc = zc - z0[tree]
+    # the top of a tree is near its (extrapolated) axis; farther cells may be a neighbour's
+    ok = dist <= np.minimum(crown_reach(hc), TOP_REACH_M)
+    ztop = np.full(T, -np.inf)
+    np.maximum.at(ztop, tree[ok], zc[ok])
+    found = np.isfinite(ztop)
+    heights[found] = ztop[found] - z0[found]
+    # returns of the tree within 1 m of its top: several make the top "visible"
+    cell_tree = np.full(nx * ny, -1)
+    cell_tree[occ[ok]] = tree[ok]
+    pt = cell_tree[key]
+    hit = (pt >= 0) & (q[:, 2] >= ztop[np.maximum(pt, 0)] - 1.0)
+    visible = np.bincount(pt[hit], minlength=T) >= 3
+    return heights, visible
+
+
+def branch_fraction(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
+                    top: float, cfg: Config, voxel: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5a: per slice of ``track_step_m`` from the bottom of the detection slice to ``top``,
+    the fraction of the occupied voxels (one point per ``voxel``, so that it measures occupied
+    space, not point density) that lie farther than r(h) + ``crown_gap_m`` from the axis,
+    within ``CROWN_NEAR_M`` of the bark. Returns (slice bottoms, fractions; NaN where < 5 voxels)."""
+    m = cfg.measure
+    step = m.track_step_m
+    edges = np.arange(cfg.stems.slice_low_m, top + step, step)
+    if len(edges) < 2 or not len(p):
+        return edges[:-1], np.full(max(len(edges) - 1, 0), np.nan)
+    ijk = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
+    span = ijk.max(axis=0) + 1
+    _, first = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_index=True)
+    hp, pp = h[first], p[first]
+    Hs = np.array([s.h for s in slices])
+    Rs = np.array([s.r for s in slices])
+    rel = pp[:, :2] - axis.xy(hp)
+    d = np.hypot(rel[:, 0], rel[:, 1]) - np.interp(hp, Hs, Rs)
+    inside = d <= CROWN_NEAR_M
+    nb = len(edges) - 1
+    b = np.digitize(hp[inside], edges) - 1
+    valid = (b >= 0) & (b < nb)
+    far = valid & (d[inside] > m.crown_gap_m)
+    total = np.bincount(b[valid], minlength=nb).astype(float)
+    out = np.bincount(b[far], minlength=nb)
+    # azimuth sectors holding branch voxels: the own crown surrounds the stem, a neighbour's
+    # crown reaching in comes from one side
+    ang = np.arctan2(rel[inside, 1], rel[inside, 0])
+    sector = ((ang + np.pi) / (2 * np.pi) * CROWN_SECTORS).astype(int) % CROWN_SECTORS
+    occ = np.zeros((nb, CROWN_SECTORS), bool)
+    occ[b[far], sector[far]] = True
+    frac = np.where(total >= 5, out / np.maximum(total, 1), np.nan)
+    frac = np.where(occ.sum(axis=1) >= CROWN_SECTORS // 2, frac, np.minimum(frac, 0.0))
+    return edges[:-1], frac
+
+
+def crown_base(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
+               height: float | None, cfg: Config, voxel: float = 0.05,
+               window_m: float = 4.0) -> float | None:
+    """Step 5: the lowest slice from which at least 70 % of the slices in the next
+    ``window_m`` (or up to the top) have a branch fraction ≥ ``crown_fraction``.
+
+    ``p``, ``h``: this stem's own column points (nearest axis) and heights. A shrub at the
+    stem foot or a dead stub raises the fraction for a slice or two, the crown for good."""
+    if not slices:
+        return None
+    top = height if height is not None else float(h.max(initial=0.0))
+    lo, frac = branch_fraction(p, h, axis, slices, top, cfg, voxel)
+    crown = frac >= cfg.measure.crown_fraction
+    win = max(2, int(round(window_m / cfg.measure.track_step_m)))
+    for i in np.flatnonzero(crown):
+        w = frac[i:i + win]
+        ok = np.isfinite(w)
+        if ok.sum() and crown[i:i + win][ok].mean() >= 0.7:
+            return float(lo[i])
+    return None
+
+
+def stem_volume(slices: list[StemSlice], dbh_r: float, height: float | None, cfg: Config,
+                lean_deg: float) -> float | None:
+    """Step 6: stem volume (m³) by Smalian sections of 0.1 m.
+
+    Below breast height the measured radii (butt swell; constant below the lowest slice);
+    above it the taper ``r(h) = r_bh·((H − h)/(H − h_bh))^p`` through the measured DBH, with
+    ``p`` the median of the exponents that the radii measured every ``taper_step_m`` imply
+    (0.3 ≤ p ≤ 1.5; 0.7 without enough of them). Radii of horizontal tracking slices are
+    corrected to perpendicular cuts for the lean."""
+    if height is None or not np.isfinite(height) or height <= cfg.measure.breast_height_m:
+        return None
+    m = cfg.measure
+    hb = m.breast_height_m
+    k = 2.0 / (1.0 + 1.0 / np.cos(np.radians(lean_deg)))  # horizontal → perpendicular cut
+    Hs = np.array([s.h for s in slices])
+    Rs = np.array([s.r for s in slices]) * k
+    bins = np.floor(Hs / m.taper_step_m).astype(int)
+    hk = np.array([np.median(Hs[bins == b]) for b in np.unique(bins)])
+    rk = np.array([np.median(Rs[bins == b]) for b in np.unique(bins)])
+    p = 0.7
+    use = (hk > hb + 1.0) & (hk < height - 0.5)
+    if use.sum() >= 2:
+        base = (height - hk[use]) / (height - hb)
+        p_i = np.log(np.clip(rk[use] / dbh_r, 1e-3, None)) / np.log(base)
+        p = float(np.clip(np.median(p_i), 0.3, 1.5))
+    zz = np.linspace(0.0, height, max(20, int(height / 0.1) + 1))
+    r = dbh_r * np.clip((height - zz) / (height - hb), 0, None) ** p
+    below = (hk < hb) & (rk < 1.5 * dbh_r)
+    if below.any():
+        hz = np.concatenate([hk[below], [hb]])
+        rz = np.concatenate([rk[below], [dbh_r]])
+        r = np.where(zz < hb, np.interp(zz, hz, rz), r)
+    area = np.pi * r ** 2
+    return float(np.sum(0.5 * (area[1:] + area[:-1]) * np.diff(zz)))
+
+
+def stem_quality(c: Circle, agreement_cm: float) -> float:
+    """Quality 0..1: geometric mean of arc coverage (full at 180°), residual relative to the
+    radius (half at 5 %) and agreement of the neighbouring slice diameters (half at 5 %)."""
+    q_arc = min(c.arc_deg / 180.0, 1.0)
+    q_res = 1.0 / (1.0 + (c.rmse / (0.05 * c.r)) ** 2)
+    d = 200 * c.r
+    q_agr = 1.0 / (1.0 + (agreement_cm / (0.05 * d)) ** 2) if np.isfinite(agreement_cm) else 0.5
+    return float((q_arc * q_res * q_agr) ** (1 / 3))
+
+
+def remove_duplicates(ms: list[StemMeasurement]) -> list[StemMeasurement]:
+    """Step 7: of two stems whose breast-height circles overlap, keep the better one."""
+    order = sorted(range(len(ms)), key=lambda i: (-ms[i].quality, -ms[i].dbh.n))
+    kept: list[int] = []
+    for i in order:
+        a = ms[i].dbh
+        if all(np.hypot(a.cx - ms[j].dbh.cx, a.cy - ms[j].dbh.cy) >= 0.8 * (a.r + ms[j].dbh.r) for j in kept):
+            kept.append(i)
+    return [ms[i] for i in sorted(kept)]
+
+
+def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
+                  hag: np.ndarray | None = None, seed: int = 0,
+                  progress: Callable[[int], None] | None = None) -> list[Tree]:
+    """Trees from stem candidates: track (1), axis (2), DBH (3) per stem, duplicates (7),
+    crowns and heights (4), crown base (5), volume (6).
+
+    ``hag``: heights above ground of ``xyz`` when already known; ``progress(n)`` is called
+    after each candidate. Raises NoTreesError when no candidate survives the measurement."""
+    cfg = cfg or Config()
+    m = cfg.measure
+    xyz = np.asarray(xyz, float)
+    if hag is None:
+        hag = ground.height_above(xyz)
+    rng = np.random.default_rng(seed)
+    index = ColumnIndex(xyz[:, :2])
+    h_cloud = float(hag.max(initial=0.0))
+    measured: list[StemMeasurement] = []
+    for cand in candidates:
+        if progress is not None:
+            progress(1)
+        col = index.query(cand.x, cand.y, cand.radius_m + COLUMN_REACH_M)
+        p = xyz[col]
+        z0 = float(ground.z_at(np.array([[cand.x, cand.y]]))[0])
+        h = p[:, 2] - z0
+        band = float(np.clip(1.5 * cand.spacing_m, 0.015, 0.04))
+        slices = track_stem(p, h, cand, cfg, band, rng, h_cloud)
+        axis = fit_axis(slices, z0, (LOWEST_SLICE_M, m.breast_height_m + 3.0))
+        r_track = float(np.median([s.r for s in slices if abs(s.h - m.breast_height_m) <= 0.6]))
+        c, agreement = dbh_along_stem(p, axis, r_track, cfg, band, rng)
+        if c is None:
+            continue
+        # local ground at the measured centre, then the axis through the measured centre
+        z0 = float(ground.z_at(np.array([[c.cx, c.cy]]))[0])
+        axis.z0 = z0
+        shift = np.array([c.cx, c.cy]) - axis.xy(m.breast_height_m)
+        axis.x0 += shift[0]
+        axis.y0 += shift[1]
+        if 200 * c.r < cfg.stems.min_dbh_cm or 200 * c.r > cfg.stems.max_dbh_cm:
+            continue
+        sm = StemMeasurement(axis, c, slices, agreement, column=col)
+        sm.quality = stem_quality(c, agreement)
+        measured.append(sm)
+    measured = remove_duplicates(measured)
+    candidates_spacing = float(np.median([c.spacing_m for c in candidates])) if candidates else 0.0
+    if not measured:
+        raise NoTreesError(
+            f"{len(candidates)} stem candidate(s) in the detection slice, but none gives a trunk "
+            f"circle at {m.breast_height_m:g} m above ground with DBH {cfg.stems.min_dbh_cm:g}–"
+            f"{cfg.stems.max_dbh_cm:g} cm (shrubs or saplings only?)")
+    axes = [s.axis for s in measured]
+    radii = np.array([s.dbh.r for s in measured])
+    heights, visible = assign_crowns(xyz, hag, axes, radii, cfg)
+    trees: list[Tree] = []
+    for t, sm in enumerate(measured):
+        p = xyz[sm.column]
+        h = p[:, 2] - sm.axis.z0
+        owner, _ = _axis_distance(np.column_stack([p[:, :2], h]), axes, radii)
+        H = float(heights[t]) if np.isfinite(heights[t]) else None
+        if H is not None and H < m.breast_height_m:
+            H = None
+        sm.height_m, sm.top_visible = H, (bool(visible[t]) if H is not None else None)
+        voxel = max(0.05, 2.0 * candidates_spacing)
+        own = owner == t
+        sm.crown_base_m = crown_base(p[own], h[own], sm.axis, sm.slices, H, cfg, voxel)
+        if sm.crown_base_m is not None and H is not None:
+            sm.crown_base_m = min(sm.crown_base_m, H)
+        sm.volume_m3 = stem_volume(sm.slices, sm.dbh.r, H, cfg, sm.axis.lean_deg)
+    order = sorted(range(len(measured)), key=lambda i: (measured[i].dbh.cy, measured[i].dbh.cx))
+    for k, i in enumerate(order, start=1):
+        sm = measured[i]
+        lean_axis = fit_axis(sm.slices, sm.axis.z0)
+        trees.append(Tree(
+            tree_id=k, x=sm.dbh.cx, y=sm.dbh.cy, z_ground=sm.axis.z0, dbh_cm=200 * sm.dbh.r,
+            height_m=sm.height_m, crown_base_m=sm.crown_base_m, volume_m3=sm.volume_m3,
+            n_points=int(sm.dbh.n), fit_rmse_cm=100 * sm.dbh.rmse, quality=sm.quality,
+            lean_deg=lean_axis.lean_deg, arc_deg=sm.dbh.arc_deg, top_visible=sm.top_visible))
+    return trees
+
+
+def label_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], tolerance_m: float = 0.05) -> np.ndarray:
+    """tree_id of every stem point (0 = none): points within the breast-height radius (1.3×
+    below 1 m: butt swell) plus ``tolerance_m`` of the breast-height centre, widened by the lean (whose direction a Tree
+    row does not keep), from the ground to the crown base (or the top)."""
+    labels = np.zeros(len(xyz), np.uint32)
+    if not trees or not len(xyz):
+        return labels
+    index = ColumnIndex(xyz[:, :2])
+    for t in trees:
+        r_bh = t.dbh_cm / 200.0
+        top = t.crown_base_m or t.height_m or 20.0
+        lean = np.tan(np.radians(t.lean_deg or 0.0))
+        col = index.query(t.x, t.y, r_bh * 1.3 + tolerance_m + lean * max(top - 1.3, 1.3))
+        h = hag[col]
+        r = np.where(h < 1.0, 1.3 * r_bh, r_bh)  # the stem only narrows above; butt swell below
+        d = np.hypot(xyz[col, 0] - t.x, xyz[col, 1] - t.y)
+        stem = (h > 0) & (h <= top) & (d <= r + tolerance_m + lean * np.abs(h - 1.3))
+        labels[col[stem]] = t.tree_id
+    return labels

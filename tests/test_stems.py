@@ -1,0 +1,329 @@
+"""Stem detection and measurement against synthetic stems of known geometry, and the real scan.
+
+The synthetic scenes sample surfaces directly (no ray casting): tapered, leaning, elliptic
+stems whose visible side faces the given stations, radial range noise, a sloped ground,
+crowns with whorls of branches above the crown base, shrubs and saplings.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stemmap.config import Config
+from stemmap.errors import NoTreesError
+from stemmap.stems import detect_stems, measure_stems
+from stemmap.stems.detect import auto_sizes, detect_stems_with_stats
+from stemmap.stems.measure import stem_volume, StemSlice
+from stemmap.terrain import fit_ground
+
+from conftest import REAL_LAZ
+
+
+# ------------------------------------------------------------------ synthetic scene
+
+class Scene:
+    def __init__(self, slope_deg: float = 0.0, extent: float = 6.0, spacing: float = 0.01,
+                 seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+        self.g = np.tan(np.radians(slope_deg))  # ground z = g * x
+        self.spacing = spacing
+        self.parts = []
+        n = int(extent / 0.05)
+        gx, gy = np.meshgrid(np.linspace(-extent, extent, n), np.linspace(-extent, extent, n))
+        gx, gy = gx.ravel(), gy.ravel()
+        self.parts.append(np.column_stack([gx, gy, self.ground(gx) + self.rng.normal(0, 0.005, gx.size)]))
+
+    def ground(self, x):
+        return self.g * np.asarray(x)
+
+    def stem(self, x, y, dbh_cm, height, lean_deg=0.0, lean_az_deg=0.0, q=1.0, p=0.7,
+             stations=((0.0, 0.0),), noise=0.002, h_visible=None, crown_base=None, crown_r=1.5):
+        """A stem whose axis passes (x, y) at 1.3 m above the ground; DBH = area-equivalent
+        diameter of the elliptic section (axis ratio q); taper exponent p; returns truth."""
+        rng = self.rng
+        lr, az = np.radians(lean_deg), np.radians(lean_az_deg)
+        u = np.array([np.sin(lr) * np.cos(az), np.sin(lr) * np.sin(az), np.cos(lr)])
+        zbh = self.ground(x) + 1.3
+        # the base: where the axis meets the ground (iterate on the slope)
+        s_bh = 1.3 / u[2]
+        for _ in range(20):
+            base = np.array([x, y, zbh]) - s_bh * u
+            s_bh = (zbh - self.ground(base[0])) / u[2]
+        base = np.array([x, y, zbh]) - s_bh * u
+        L = (self.ground(x) + height - base[2]) / u[2]
+        r_bh = dbh_cm / 200.0
+        s_top = L if h_visible is None else min(L, (self.ground(x) + h_visible - base[2]) / u[2])
+        s = np.arange(-0.2, s_top, self.spacing)
+        r = r_bh * np.clip((L - s) / (L - s_bh), 0, None) ** p
+        e1 = np.cross(u, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(u, e1)
+        a, b = r / np.sqrt(q), r * np.sqrt(q)
+        pts = []
+        for si, ai, bi in zip(s, a, b):  # one ring per axis step (a few thousand rings)
+            nt = max(8, int(2 * np.pi * ai / self.spacing))
+            t = rng.uniform(0, 2 * np.pi, nt)
+            ring = base + si * u + np.outer(ai * np.cos(t), e1) + np.outer(bi * np.sin(t), e2)
+            normal = np.outer(bi * np.cos(t), e1) + np.outer(ai * np.sin(t), e2)
+            seen = np.zeros(nt, bool)
+            for sx, sy in stations:
+                view = np.array([sx, sy, self.ground(sx) + 1.5]) - ring
+                seen |= np.einsum("ij,ij->i", normal, view) > 0
+            ring = ring[seen]
+            ax_pt = base + si * u
+            radial = ring - ax_pt
+            radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+            pts.append(ring + radial * rng.normal(0, noise, (len(ring), 1)))
+        stem_pts = np.vstack(pts)
+        stem_pts = stem_pts[stem_pts[:, 2] >= self.ground(stem_pts[:, 0])]
+        self.parts.append(stem_pts)
+        truth = dict(x=x, y=y, dbh_cm=dbh_cm, height=height, lean=lean_deg,
+                     volume=float(np.sum(np.pi * r[s >= 0] ** 2) * self.spacing) if h_visible is None else None)
+        if crown_base is not None:
+            self.crown(base, u, L, crown_base, crown_r, height, x)
+            truth["crown_base"] = crown_base
+        return truth
+
+    def crown(self, base, u, L, crown_base, crown_r, height, x):
+        """Whorls of branches every 0.5 m above the crown base and foliage points."""
+        rng = self.rng
+        pts = []
+        zg = self.ground(x)
+        h = crown_base
+        while h < height - 0.3:
+            s = (zg + h - base[2]) / u[2]
+            a = base + s * u
+            rel = (h - crown_base) / (height - crown_base)
+            reach = crown_r * np.sqrt(max(1 - (2 * rel - 1) ** 2, 0.1))
+            for ang in rng.uniform(0, 2 * np.pi, 5):
+                t = np.arange(0.05, reach, 0.02)[:, None]
+                d = np.array([np.cos(ang), np.sin(ang), 0.2])
+                pts.append(a + t * d + rng.normal(0, 0.01, (len(t), 3)))
+                # foliage around the branch
+                k = int(40 * reach)
+                pts.append(a + rng.uniform(0.1, reach, (k, 1)) * d + rng.normal(0, 0.15, (k, 3)))
+            h += 0.5
+        top = base + L * u
+        pts.append(top + rng.normal(0, 0.05, (20, 3)) * [1, 1, 0.2] - [0, 0, 0.1])
+        pts = np.vstack(pts)
+        self.parts.append(pts[pts[:, 2] <= zg + height])
+
+    def shrub(self, x, y, radius=0.4, height=1.8, n=3000):
+        """A bushy blob of leaves and twigs."""
+        rng = self.rng
+        c = np.array([x, y])
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v *= rng.uniform(0, 1, (n, 1)) ** (1 / 3)
+        p = np.column_stack([c + radius * v[:, :2], 0.5 * height * (1 + v[:, 2])])
+        p[:, 2] += self.ground(p[:, 0])
+        self.parts.append(p)
+
+    def cloud(self) -> np.ndarray:
+        return np.vstack(self.parts)
+
+
+def run(xyz, cfg=None):
+    cfg = cfg or Config()
+    g = fit_ground(xyz, cfg.terrain)
+    hag = g.height_above(xyz)
+    cands = detect_stems(xyz, hag, cfg.stems)
+    return measure_stems(xyz, g, cands, cfg, hag=hag)
+
+
+def nearest(trees, x, y):
+    d = [np.hypot(t.x - x, t.y - y) for t in trees]
+    return trees[int(np.argmin(d))], float(min(d))
+
+
+FULL = ((-5.0, 0.0), (5.0, 0.0), (0.0, 5.0), (0.0, -5.0))
+
+
+# ------------------------------------------------------------------ DBH geometry
+
+def test_cylinder_30cm_measures_30():
+    sc = Scene(seed=1)
+    sc.stem(0.0, 0.0, 30.0, 12.0, p=0.0, stations=FULL, noise=0.002, h_visible=4.0)
+    trees = run(sc.cloud())
+    assert len(trees) == 1
+    t = trees[0]
+    assert abs(t.dbh_cm - 30.0) <= 0.3
+    assert np.hypot(t.x, t.y) < 0.01
+    assert t.lean_deg < 0.5
+    assert t.arc_deg >= 330
+    assert t.fit_rmse_cm < 0.4
+    assert abs(t.z_ground - 0.0) < 0.03
+
+
+def test_leaning_elliptic_stem():
+    sc = Scene(seed=2)
+    sc.stem(0.5, -0.3, 30.0, 15.0, lean_deg=5.0, lean_az_deg=40.0, q=0.9, stations=FULL,
+            noise=0.003, h_visible=6.0)
+    t, d = nearest(run(sc.cloud()), 0.5, -0.3)
+    assert d < 0.015  # the centre at breast height, not the base or a vertical projection
+    assert abs(t.dbh_cm - 30.0) <= 0.5
+    assert abs(t.lean_deg - 5.0) <= 1.0
+
+
+def test_partial_arc_single_station():
+    sc = Scene(seed=3)
+    sc.stem(6.0, 2.0, 24.0, 14.0, stations=((0.0, 0.0),), noise=0.003, h_visible=5.0)
+    trees = run(sc.cloud())
+    assert len(trees) == 1
+    t = trees[0]
+    assert 120 <= t.arc_deg <= 200
+    assert abs(t.dbh_cm - 24.0) <= 0.6
+    assert np.hypot(t.x - 6.0, t.y - 2.0) < 0.02
+
+
+def test_shrub_touching_stem_does_not_bias_dbh():
+    sc = Scene(seed=4)
+    sc.stem(0.0, 0.0, 26.0, 14.0, stations=FULL, noise=0.003, h_visible=5.0)
+    sc.shrub(0.13 + 0.3, 0.0, radius=0.35, height=1.9)  # the blob touches the bark
+    trees = run(sc.cloud())
+    assert len(trees) == 1
+    assert abs(trees[0].dbh_cm - 26.0) <= 0.5
+    assert np.hypot(trees[0].x, trees[0].y) < 0.02
+
+
+def test_sapling_not_reported_tree_is():
+    sc = Scene(seed=5)
+    sc.stem(-2.0, 1.0, 5.0, 3.0, stations=FULL, noise=0.002)
+    sc.stem(2.0, -1.0, 20.0, 12.0, stations=FULL, noise=0.002, h_visible=4.0)
+    trees = run(sc.cloud())
+    assert len(trees) == 1
+    t, d = nearest(trees, 2.0, -1.0)
+    assert d < 0.02 and abs(t.dbh_cm - 20.0) <= 0.4
+
+
+def test_slope_breast_height_above_local_ground():
+    """On a 30° slope a strongly tapering stem measures its DBH 1.3 m above the ground at
+    the stem centre (not the uphill or downhill side, not a global ground height)."""
+    sc = Scene(slope_deg=30.0, seed=6)
+    sc.stem(1.0, 0.5, 30.0, 10.0, p=1.0, stations=FULL, noise=0.002, h_visible=4.0)  # 3.4 cm/m
+    t, d = nearest(run(sc.cloud()), 1.0, 0.5)
+    assert d < 0.02
+    assert abs(t.z_ground - sc.ground(1.0)) < 0.04
+    assert abs(t.dbh_cm - 30.0) <= 0.4
+
+
+def test_multiple_stems_sparse_and_dense():
+    """The same stand at 3 cm and 5 mm point spacing: auto sizes find all four stems."""
+    for spacing in (0.03, 0.005):
+        sc = Scene(seed=7, spacing=spacing)
+        truth = [sc.stem(x, y, d, 12.0, stations=FULL, noise=0.003, h_visible=2.5)
+                 for x, y, d in [(-3, -3, 12.0), (3, -2, 18.0), (-2, 3, 35.0), (2.5, 2.5, 50.0)]]
+        trees = run(sc.cloud())
+        assert len(trees) == 4, spacing
+        for tr in truth:
+            t, d = nearest(trees, tr["x"], tr["y"])
+            assert d < 0.03
+            assert abs(t.dbh_cm - tr["dbh_cm"]) <= 0.8, (spacing, tr, t.dbh_cm)
+
+
+# ------------------------------------------------------------------ height, crown, volume
+
+def test_height_and_crown_base():
+    sc = Scene(seed=8, spacing=0.015)
+    tr = sc.stem(0.0, 0.0, 28.0, 16.0, stations=FULL, noise=0.003, crown_base=8.0, crown_r=2.0)
+    t = run(sc.cloud())[0]
+    assert abs(t.height_m - 16.0) <= 0.5
+    assert abs(t.crown_base_m - tr["crown_base"]) <= 0.5
+    assert abs(t.dbh_cm - 28.0) <= 0.4
+
+
+def test_volume_of_a_paraboloid_taper():
+    """Smalian sections and the fitted taper reproduce r = r_bh((H-h)/(H-1.3))^p."""
+    H, r_bh, p = 18.0, 0.15, 0.7
+    hs = np.arange(0.3, 9.0, 0.25)
+    slices = [StemSlice(h, 0.0, 0.0, r_bh * ((H - h) / (H - 1.3)) ** p, 0.002, 300.0, 100) for h in hs]
+    v = stem_volume(slices, r_bh, H, Config(), 0.0)
+    zz = np.linspace(0, H, 20001)
+    truth = np.trapezoid(np.pi * (r_bh * ((H - zz) / (H - 1.3)) ** p) ** 2, zz)
+    assert abs(v - truth) / truth < 0.03
+
+
+def test_volume_from_measured_stem():
+    sc = Scene(seed=9, spacing=0.015)
+    tr = sc.stem(0.0, 0.0, 30.0, 15.0, p=0.7, stations=FULL, noise=0.002)
+    t = run(sc.cloud())[0]
+    assert abs(t.volume_m3 - tr["volume"]) / tr["volume"] < 0.1
+    assert 0.0 < t.quality <= 1.0
+
+
+# ------------------------------------------------------------------ errors and sizes
+
+def test_no_points_in_slice_message():
+    sc = Scene(seed=10)
+    xyz = sc.cloud()
+    g = fit_ground(xyz)
+    with pytest.raises(NoTreesError, match="no points 1–1.6 m above ground"):
+        detect_stems(xyz, g.height_above(xyz), Config().stems)
+
+
+def test_only_shrubs_are_no_trees():
+    sc = Scene(seed=11)
+    for x, y in [(-2, -2), (2, 1), (0, 3)]:
+        sc.shrub(x, y, radius=0.6, height=2.0, n=6000)
+    with pytest.raises(NoTreesError, match="stem"):
+        run(sc.cloud())
+
+
+def test_none_stem_shaped_message():
+    """The message names the slice, the clusters, the largest one and what was needed."""
+    sc = Scene(seed=12)
+    sc.stem(0.0, 0.0, 20.0, 10.0, stations=FULL, h_visible=2.0)
+    xyz = sc.cloud()
+    g = fit_ground(xyz)
+    cfg = Config().stems.model_copy(update={"min_points": 100000})
+    with pytest.raises(NoTreesError, match=r"has \d+ points in \d+ clusters but none is stem-shaped: "
+                                           r"largest cluster \d+ points, need ≥ 100000 \(point spacing"):
+        detect_stems(xyz, g.height_above(xyz), cfg)
+
+
+def test_auto_sizes_follow_spacing():
+    cfg = Config().stems
+    v1, d1, n1 = auto_sizes(0.005, cfg)
+    v2, d2, n2 = auto_sizes(0.03, cfg)
+    assert v1 < v2 and d1 < d2 and n1 > n2
+    assert n2 >= 10 and 0.05 <= d1 <= d2 <= 0.3
+
+
+# ------------------------------------------------------------------ the real scan
+
+@pytest.mark.skipif(not REAL_LAZ.exists(), reason="real scan not available")
+def test_real_pine_plot():
+    """The thinned real scan: 16 stems are visible in its 1.0–1.6 m slice (counted by eye on a
+    rendering of the slice: four planting rows, one stem cut by the plot edge)."""
+    from stemmap.io import read_cloud
+    c = read_cloud(REAL_LAZ)
+    trees = run(c.xyz)
+    xy = np.array([[t.x, t.y] for t in trees]) + c.offset[:2]
+    expected = np.array([[0.40, -0.04], [0.28, 2.04], [0.42, 3.99], [0.49, 6.13], [0.42, 8.23],
+                         [3.45, 1.52], [3.39, 3.54], [3.44, 5.72], [3.51, 7.69], [6.21, 1.02],
+                         [6.43, 4.71], [8.04, 4.62], [9.40, 1.23], [9.36, 3.39], [9.27, 5.42],
+                         [9.26, 7.52]])
+    assert len(trees) == len(expected)
+    d = np.hypot(*(xy[:, None, :] - expected[None]).transpose(2, 0, 1)).min(axis=0)
+    assert d.max() < 0.05
+    dbh = np.array([t.dbh_cm for t in trees])
+    assert dbh.min() > 7.0 and dbh.max() < 35.0
+    h = np.array([t.height_m for t in trees])
+    assert np.all((h > 12.0) & (h < 22.0))
+    cb = np.array([np.nan if t.crown_base_m is None else t.crown_base_m for t in trees])
+    assert np.isfinite(cb).sum() >= len(trees) - 2  # the stem cut by the plot edge may have none
+    assert np.all((cb[np.isfinite(cb)] > 3.0) & (cb[np.isfinite(cb)] < h[np.isfinite(cb)]))
+
+
+def test_label_points_marks_the_stem():
+    from stemmap.stems.measure import label_points
+    sc = Scene(seed=13)
+    sc.stem(0.0, 0.0, 30.0, 12.0, stations=FULL, h_visible=4.0)
+    xyz = sc.cloud()
+    g = fit_ground(xyz)
+    hag = g.height_above(xyz)
+    trees = run(xyz)
+    lab = label_points(xyz, hag, trees)
+    on_stem = (np.hypot(xyz[:, 0], xyz[:, 1]) < 0.2) & (hag > 0.2)
+    assert (lab[on_stem] == trees[0].tree_id).mean() > 0.98
+    assert (lab[np.hypot(xyz[:, 0], xyz[:, 1]) > 0.5] == 0).all()
