@@ -3,9 +3,8 @@ from pathlib import Path
 
 import pytest
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-if not SHARED.exists():  # CI lays shared/ beside the clone
-    SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+# shared/ lies beside the checkout (as CI lays it); STEMMAP_SHARED overrides
+SHARED = Path(os.environ.get("STEMMAP_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 DATA = SHARED / "data"
 REAL_LAZ = DATA / "pine_plot_tls.laz"
 FIELD_CSV = DATA / "field_plots_pinus.csv"

@@ -62,7 +62,7 @@ def test_stations_without_common_trees_fail_clearly(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed,plot", [(1, 2)])
+@pytest.mark.parametrize("seed,plot", [(1, None)])
 def test_slope_plot_inventory_meets_targets(tmp_path, seed, plot):
     sim = tmp_path / "sim"
     simulate("tls-slope", sim, seed=seed, plot=plot)
@@ -89,6 +89,14 @@ def test_real_scan_finds_its_stems(tmp_path):
     trees = read_csv(out / "trees.csv")
     dbh = np.array([float(t["dbh_cm"]) for t in trees])
     h = np.array([float(t["height_m"]) for t in trees if t["height_m"]])
-    assert 17 <= len(trees) <= 22
-    assert np.all((dbh > 8) & (dbh < 45))
-    assert len(h) >= len(trees) - 2 and np.median(h) > 10 and h.max() < 25
+    # the 16 stems counted by eye in the 1.0–1.6 m slice (plantation rows at x ≈ 0.4, 3.5, 6.3,
+    # 8.0 and 9.3 m); shrubs at (1.2, 9.7) and (6.3, 2.9) and a branch at (6.4, 8.0) are not stems
+    counted = np.array([[0.40, -0.04], [6.21, 1.02], [9.41, 1.24], [3.45, 1.51], [0.28, 2.04], [9.36, 3.40],
+                        [3.39, 3.54], [0.42, 3.99], [8.04, 4.62], [6.43, 4.71], [9.28, 5.42], [3.44, 5.72],
+                        [0.49, 6.13], [9.26, 7.52], [3.51, 7.69], [0.41, 8.24]])
+    xy = np.array([[float(t["x"]), float(t["y"])] for t in trees])
+    d = np.hypot(*(xy[:, None, :] - counted[None]).transpose(2, 0, 1)).min(axis=0)
+    assert np.all(d < 0.10), d
+    assert len(trees) == len(counted)
+    assert np.all((dbh > 7) & (dbh < 35))
+    assert len(h) == len(trees) and np.all((h > 14) & (h < 21))

@@ -17,15 +17,23 @@ from .config import TerrainConfig
 from .errors import StemmapError
 
 
-def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance of a random sample of points, m."""
+def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0, max_tree: int = 300_000) -> float:
+    """Median nearest-neighbour distance of a random sample of points, m.
+
+    Large clouds are thinned at random to ``max_tree`` points first; on surfaces spacing
+    scales with density^-1/2, so the thinned spacing is scaled back by sqrt(fraction)."""
     n = len(xyz)
     if n < 2:
         return float("nan")
     rng = np.random.default_rng(seed)
+    scale = 1.0
+    if n > max_tree:
+        xyz = xyz[rng.choice(n, size=max_tree, replace=False)]
+        scale = np.sqrt(max_tree / n)
+        n = max_tree
     idx = rng.choice(n, size=min(sample, n), replace=False) if n > sample else np.arange(n)
     d, _ = cKDTree(xyz).query(xyz[idx], k=2)
-    return float(np.median(d[:, 1]))
+    return float(np.median(d[:, 1]) * scale)
 
 
 def auto_cell_size(xyz: np.ndarray) -> float:

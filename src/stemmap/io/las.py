@@ -19,7 +19,8 @@ def read_las(path: str | Path) -> Cloud:
     """Read a LAS or LAZ file; coordinates stay relative to the header offset."""
     path = Path(path)
     try:
-        las = laspy.read(str(path))
+        par = laspy.LazBackend.LazrsParallel
+        las = laspy.read(str(path), laz_backend=par) if par.is_available() else laspy.read(str(path))
     except Exception as exc:  # laspy raises several kinds for a corrupt file
         raise InputError(path, f"not a readable LAS/LAZ file ({exc.__class__.__name__}: {exc})") from None
     hdr = las.header
@@ -89,4 +90,6 @@ def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
         else:
             las[k] = np.asarray(v)
     with atomic_path(path) as tmp:
-        las.write(str(tmp), do_compress=path.suffix.lower() == ".laz")
+        compress = path.suffix.lower() == ".laz"
+        backend = laspy.LazBackend.LazrsParallel if compress and laspy.LazBackend.LazrsParallel.is_available() else None
+        las.write(str(tmp), do_compress=compress, laz_backend=backend)
