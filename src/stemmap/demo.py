@@ -27,12 +27,11 @@ def run_demo(out: Path, seed: int = 1, force: bool = False, quiet: bool = False,
     od.commit()
     stations = sorted(scans.glob("station_*.laz"))
     say(f"simulated {len(stations)} stations of a 30° slope plot in {scans}", highlight=False)
-    res = inventory(stations, out / "inventory", Config(), force=True, quiet=quiet,
-                    reference=scans / "truth_trees.csv")
+    res = inventory(stations, out / "inventory", Config(), force=True, quiet=quiet)
     ev = run_evaluate_command(out / "inventory" / "trees.csv", scans / "truth_trees.csv", out / "evaluation",
                               stations=scans / "truth_stations.csv", max_distance_m=15.0, min_dbh_cm=10.0, force=True)
     s = ev["summary"]
     say(f"{res.summary['n_trees']} trees measured; detection {s['detection_rate']:.1%}, commission "
         f"{s['commission_rate']:.1%}, DBH RMSE {s['dbh_rmse_cm']:.2f} cm", highlight=False)
-    say(f"open {out / 'inventory' / 'report.html'}", highlight=False)
+    say(f"open {out / 'evaluation' / 'report.html'} (stem map with the evaluation against the truth)", highlight=False)
     return {"inventory": res, "evaluation": ev}

@@ -88,6 +88,25 @@ def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
     return float(len(ij) * cell * cell)
 
 
+def stand_area_m2(trees: list[Tree]) -> float:
+    """Area the stand figures refer to when no plot is given: the convex hull of the stems,
+    widened by half the median distance between neighbouring stems (Steiner's formula:
+    area + perimeter·b + π b²), since each stem stands for the ground around it."""
+    from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+    xy = np.array([[t.x, t.y] for t in trees])
+    if len(xy) < 2:
+        return float("nan")
+    d, _ = cKDTree(xy).query(xy, k=2)
+    b = 0.5 * float(np.median(d[:, 1]))
+    try:
+        hull = ConvexHull(xy)
+        area, perimeter = hull.volume, hull.area  # in 2D: volume = area, area = perimeter
+    except QhullError:  # stems on a line
+        area, perimeter = 0.0, 2 * float(np.ptp(xy, axis=0).max())
+    return area + perimeter * b + np.pi * b * b
+
+
 def classify_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], labels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Classification (ground 2, vegetation 3/4/5, stem 64) and tree_id (0 = none) per point."""
     cls = np.full(len(xyz), CLASS_HIGH, np.uint8)
@@ -137,12 +156,16 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
             with steps.step("Measuring stems", total=len(candidates)) as advance:
                 trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance)
-            area = (np.pi * plot.radius_m ** 2) if (plot and plot.radius_m) else scanned_area_m2(xyz)
+            if plot and plot.radius_m:
+                area, area_method = np.pi * plot.radius_m ** 2, "plot circle"
+            else:
+                area = min(stand_area_m2(trees), scanned_area_m2(xyz))
+                area_method = "convex hull of the stems widened by half the stem spacing"
             summary = {
                 "version": __version__, "n_trees": len(trees), "plot": plot_figures(trees, area),
                 "diameter_classes": diameter_classes(trees, 5.0, area),
                 "inputs": [str(p) for p in paths], "offset": cloud.offset.tolist(),
-                "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs,
+                "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs, "area_method": area_method,
             }
             rows = None
             with steps.step("Writing outputs"):
