@@ -29,6 +29,7 @@ class TerrainConfig(_Section):
     cell_size_m: float = Field(0.0, ge=0, description="grid cell for ground minima, m (0 = auto from density)")
     max_slope_deg: float = Field(50.0, gt=0, lt=90, description="steepest ground accepted between neighbouring cells, degrees")
     outlier_m: float = Field(0.3, gt=0, description="a cell minimum this far off the local ground surface is rejected, m")
+    fit_points: int = Field(2_000_000, ge=1000, description="the ground is fitted to a random subset of at most this many points (count; the heights of all points are computed)")
     refine_band_m: float = Field(0.06, ge=0, description="ground vertices move to the mean of the returns within this band of the surface, m (0 = keep the minima)")
 
 
@@ -38,6 +39,7 @@ class StemsConfig(_Section):
     max_dbh_cm: float = Field(150.0, gt=0, description="largest stem diameter accepted, cm")
     slice_low_m: float = Field(1.0, ge=0, description="bottom of the detection slice above ground, m")
     slice_high_m: float = Field(1.6, gt=0, description="top of the detection slice above ground, m")
+    upper_slices_top_m: float = Field(4.6, ge=0, description="stems hidden at breast height (shrubs, neighbours) are looked for in slices of the detection slice's thickness every 1 m above it, up to this height above ground, m (0 = off)")
     cluster_distance_m: float = Field(0.0, ge=0, description="Euclidean clustering distance, m (0 = auto from density)")
     min_points: int = Field(0, ge=0, description="fewest points of a stem in the slice (0 = auto from density)")
     polar_bins_per_deg: float = Field(2.0, gt=0, description="station map: angular bins per degree of the (log R, θ) histogram")

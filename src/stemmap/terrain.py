@@ -89,6 +89,27 @@ def robust_minima(minima: np.ndarray, outlier_m: float, max_slope_deg: float, k:
     return keep
 
 
+def reject_canopy_minima(minima: np.ndarray, keep: np.ndarray, min_height_m: float = 1.5) -> np.ndarray:
+    """Where occlusion hides the ground over whole patches, the cell minima are crowns and
+    stems that agree with each other; reject minima far above a robust quadratic trend of the
+    whole terrain (beyond ``min_height_m`` and 5 robust σ)."""
+    p = minima[keep]
+    if len(p) < 12:
+        return keep
+    c = p[:, :2].mean(axis=0)
+    x, y = (minima[:, 0] - c[0]), (minima[:, 1] - c[1])
+    A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    Ak, zk = A[keep], minima[keep, 2]
+    w = np.ones(len(zk))
+    for _ in range(6):
+        coef, *_ = np.linalg.lstsq(Ak * w[:, None], zk * w, rcond=None)
+        r = zk - Ak @ coef
+        s = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.02)
+        w = np.where(r > 2 * s, 0.05, 1.0)  # canopy minima lie above: down-weight them
+    resid = minima[:, 2] - A @ coef
+    return keep & (resid <= max(min_height_m, 5 * s))
+
+
 @dataclass
 class GroundModel:
     """A ground surface z(x, y): TIN of robust grid minima, rasterised for fast lookup."""
@@ -203,9 +224,12 @@ def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> GroundModel
     xyz = np.asarray(xyz, float)
     if len(xyz) < 10:
         raise StemmapError("too few points to model the ground")
+    if len(xyz) > cfg.fit_points:  # a random subset keeps ground returns in every cell
+        xyz = xyz[np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False)]
     cell = cfg.cell_size_m or auto_cell_size(xyz)
     minima = grid_minima(xyz, cell)
     keep = robust_minima(minima, cfg.outlier_m, cfg.max_slope_deg)
+    keep = reject_canopy_minima(minima, keep)
     pts = minima[keep] if keep.sum() >= 3 else minima
     model = _surface(xyz, pts, cell)
     if cfg.refine_band_m > 0:
