@@ -327,3 +327,21 @@ def test_label_points_marks_the_stem():
     on_stem = (np.hypot(xyz[:, 0], xyz[:, 1]) < 0.2) & (hag > 0.2)
     assert (lab[on_stem] == trees[0].tree_id).mean() > 0.98
     assert (lab[np.hypot(xyz[:, 0], xyz[:, 1]) > 0.5] == 0).all()
+
+
+def test_stem_hidden_at_breast_height_found_above():
+    """A stem hidden from 0.8 to 2.6 m (a shrub in front of it from every station) is found in
+    an upper slice and its DBH carried down along the taper of the other stems."""
+    sc = Scene(seed=14, spacing=0.015)
+    truth = [sc.stem(x, y, d, 14.0, stations=FULL, noise=0.003, h_visible=6.0)
+             for x, y, d in [(-3, -3, 22.0), (3, -2, 26.0), (-2, 3, 30.0), (2.5, 2.5, 28.0)]]
+    hidden = sc.stem(0.0, 0.0, 32.0, 14.0, stations=FULL, noise=0.003, h_visible=6.0)
+    stem = sc.parts.pop()
+    near = np.hypot(stem[:, 0], stem[:, 1]) < 0.3
+    sc.parts.append(stem[~(near & (stem[:, 2] > 0.8) & (stem[:, 2] < 2.6))])
+    trees = run(sc.cloud())
+    assert len(trees) == 5
+    for tr in truth + [hidden]:
+        t, d = nearest(trees, tr["x"], tr["y"])
+        assert d < 0.03
+        assert abs(t.dbh_cm - tr["dbh_cm"]) <= 0.8, (tr, t.dbh_cm)

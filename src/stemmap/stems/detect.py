@@ -18,6 +18,9 @@ The steps, after the usual TLS trunk-detection recipe (slice, filter, cluster, f
    has points inside its best circle, a trunk cannot).
 6. ``reject_rough`` — a residual far above the cloud's own noise level (the median residual of
    all candidates) marks the front of a shrub.
+7. ``upper_slices`` — a stem hidden in the slice from every station (a shrub or a neighbour in
+   front of it) shows higher up: steps 1–5 are repeated in slices stacked above, away from the
+   stems found already; measure follows such a stem down to breast height.
 """
 from __future__ import annotations
 
@@ -50,6 +53,7 @@ class StemCandidate:
     arc_deg: float
     spacing_m: float  # point spacing of the slice, m
     sub_radii_m: list[float] = field(default_factory=list)  # radius per sub-slice (NaN = none)
+    h_m: float = 1.3  # height above ground of the slice it was found in, m
 
     @property
     def dbh_cm(self) -> float:
@@ -346,11 +350,39 @@ def detect_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = Non
 
 def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
                             seed: int = 0) -> tuple[list[StemCandidate], SliceStats]:
-    """As ``detect_stems`` but never raises; also returns what the slice looked like."""
+    """As ``detect_stems`` but never raises; also returns what the (breast-height) slice
+    looked like. Stems hidden in that slice (a shrub or a neighbour in front of every
+    station) are then looked for in the ``upper_slices`` (step 7)."""
     cfg = cfg or StemsConfig()
     if cfg.slice_high_m <= cfg.slice_low_m:
         raise NoTreesError(f"empty detection slice: slice_high_m {cfg.slice_high_m} ≤ slice_low_m {cfg.slice_low_m}")
+    rng = np.random.default_rng(seed)
+    found, stats = slice_stems(xyz, hag, cfg, rng)
+    for lo, hi in upper_slices(cfg):
+        found += slice_stems(xyz, hag, cfg.model_copy(update={"slice_low_m": lo, "slice_high_m": hi}),
+                             rng, known=found)[0]
+    return reject_rough(found), stats
+
+
+def upper_slices(cfg: StemsConfig, step_m: float = 1.0) -> list[tuple[float, float]]:
+    """Step 7: slices of the detection slice's thickness every ``step_m`` above it, up to
+    ``upper_slices_top_m``."""
+    dz = cfg.slice_high_m - cfg.slice_low_m
+    lows = np.arange(cfg.slice_low_m + step_m, cfg.upper_slices_top_m - dz + 1e-9, step_m)
+    return [(float(lo), float(lo + dz)) for lo in lows]
+
+
+def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, rng: np.random.Generator,
+                known: list[StemCandidate] | None = None) -> tuple[list[StemCandidate], SliceStats]:
+    """Steps 1–5 in the slice ``cfg.slice_low_m``–``slice_high_m``. ``known``: stems found
+    already (in a lower slice): their surroundings (radius + 0.5 m, room for a lean) are
+    left out, so that only stems hidden lower down are found here."""
     sel = breast_height_slice(hag, cfg)
+    if known and len(sel):
+        kxy = np.array([[c.x, c.y] for c in known])
+        d, j = cKDTree(kxy).query(xyz[sel, :2])
+        r = np.array([c.radius_m for c in known])
+        sel = sel[d > r[j] + 0.5]
     if len(sel) < 3:
         return [], SliceStats(len(sel), float("nan"), float("nan"), float("nan"), 0, 0, 0)
     pts = np.column_stack([xyz[sel, :2], hag[sel]])  # z = height above ground (slope-free)
@@ -365,10 +397,10 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
     sizes = np.bincount(labels, minlength=n_cl) if n_cl else np.zeros(0, int)
     stats = SliceStats(len(sel), spacing, voxel, dist, min_points, int(n_cl),
                        int(sizes.max()) if n_cl else 0)
-    rng = np.random.default_rng(seed)
     order = np.argsort(labels, kind="stable")
     starts = np.r_[0, np.cumsum(sizes)]
     found: list[StemCandidate] = []
+    h_mid = 0.5 * (cfg.slice_low_m + cfg.slice_high_m)
     for lab in np.flatnonzero(sizes >= min_points):
         members = order[starts[lab]:starts[lab + 1]]
         p = vox[members]
@@ -377,9 +409,12 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
             continue
         if np.ptp(p[:, 2]) < 0.5 * (cfg.slice_high_m - cfg.slice_low_m):  # a twig, not a trunk
             continue
-        found += stem_circles(np.column_stack([p[:, :2], p[:, 2]]), p[:, 2], cfg,
-                              max(spacing_v, voxel), min_points, rng, everything)
-    return reject_rough(found), stats
+        for c in stem_circles(np.column_stack([p[:, :2], p[:, 2]]), p[:, 2], cfg,
+                              max(spacing_v, voxel), min_points, rng, everything):
+            c.h_m = h_mid
+            if not any(np.hypot(c.x - q.x, c.y - q.y) < c.radius_m + q.radius_m for q in found):
+                found.append(c)
+    return found, stats
 
 
 def reject_rough(cands: list[StemCandidate], factor: float = 2.5, min_count: int = 5) -> list[StemCandidate]:

@@ -31,13 +31,15 @@ from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..errors import NoTreesError
-from ..geometry.circle import Circle, fit_robust
+from ..geometry.circle import Circle, arc_coverage_deg, fit_robust
 from ..inventory import Tree
 from .detect import StemCandidate, opaque_ransac, refine_circle
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
 MIN_ARC_DEG = 60.0
-MISSES_TO_STOP = 3  # consecutive failed slices that end the tracking
+MISSES_TO_STOP = 3
+MIN_TRACK_M = 1.0  # a trunk is followed over at least this height; a shrub's arc is not, m
+ROUGH_FACTOR = 3.0  # a DBH fit residual beyond this × the plot's median residual is spoilt  # consecutive failed slices that end the tracking
 COLUMN_REACH_M = 1.0  # points within r + this of the stem centre are the stem's column
 DBH_K_OUT = 2.0  # DBH fit: outward residuals beyond this many σ are rejected (mixed pixels)
 DBH_OFFSETS_M = np.array([-0.2, 0.0, 0.2, 0.4, 0.6])  # slabs for the DBH line, m from breast height
@@ -155,7 +157,7 @@ def track_stem(p: np.ndarray, h: np.ndarray, cand: StemCandidate, cfg: Config, b
     order = np.argsort(h)
     hs, ps = h[order], p[order]
     half = max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m))
-    h_start = 0.5 * (cfg.stems.slice_low_m + cfg.stems.slice_high_m)
+    h_start = cand.h_m
     start = StemSlice(h_start, cand.x, cand.y, cand.radius_m, cand.rmse_m, cand.arc_deg, cand.n_points)
     out = [start]
     for direction in (+1, -1):
@@ -294,6 +296,125 @@ def dbh_along_stem(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, b
         ref = cs[k]
         ref = Circle(ref.cx + axis.bx * (hb - hs[k]), ref.cy + axis.by * (hb - hs[k]), ref.r, ref.rmse, ref.n, ref.arc_deg)
     return Circle(ref.cx, ref.cy, r_bh, ref.rmse, ref.n, ref.arc_deg), agreement
+
+
+def axis_frame(p: np.ndarray, axis: StemAxis, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points in the frame of the axis at height h: (s along the axis, uv in the normal
+    plane, centre3d, basis (2, 3))."""
+    u = axis.direction
+    c3 = np.array([*axis.xy(h), axis.z0 + h])
+    e1 = np.cross([0.0, 1.0, 0.0], u)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    d = p - c3
+    return d @ u, np.column_stack([d @ e1, d @ e2]), c3, np.stack([e1, e2])
+
+
+def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 15.0) -> np.ndarray:
+    """Step 3e: mask of the points NOT at the tangent edges of their visible arcs. The
+    angles ``phi`` (rad, about the stem centre) split into arcs at gaps wider than
+    ``min_gap_deg``; the outer ``fraction`` of each arc's extent (where the beam grazes the
+    bark: mixed pixels, a widened footprint) is masked out."""
+    n = len(phi)
+    if n < 10:
+        return np.ones(n, bool)
+    order = np.argsort(phi)
+    a = phi[order]
+    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+    cut = gaps > np.radians(min_gap_deg)
+    keep = np.ones(n, bool)
+    if not cut.any():
+        return keep  # seen all round: no silhouette edges
+    # unroll so that the sequence starts after the widest gap
+    start = int(np.argmax(gaps)) + 1
+    idx = np.roll(np.arange(n), -start)
+    ang = np.unwrap(a[idx])
+    seg = np.r_[0, np.cumsum(cut[np.roll(np.arange(n), -start)][:-1])]
+    for k in np.unique(seg):
+        m = seg == k
+        lo, hi = ang[m].min(), ang[m].max()
+        w = fraction * (hi - lo)
+        edge = (ang[m] < lo + w) | (ang[m] > hi - w)
+        keep[order[idx[m]][edge]] = False
+    return keep
+
+
+def fit_tapered_section(p: np.ndarray, axis: StemAxis, start: Circle, hb: float, band: float,
+                        k: float, k_out: float, span: tuple[float, float] = (-0.4, 0.8),
+                        iterations: int = 12) -> tuple[Circle, float] | None:
+    """Step 3f: the stem section from ``span`` (m along the axis around breast height) at
+    once: a tapered cylinder, centre c + b·s and radius r + t·s at axial distance s, fitted
+    by Gauss–Newton on the orthogonal residuals. Points start within ``2·band`` of the
+    ``start`` circle; every iteration keeps residuals within [med − k·σ, med + k_out·σ]
+    (mixed pixels and footprint blooming lie outside the bark) and leaves out the arcs'
+    tangent edges (``trim_arc_edges``). Returns (the breast-height circle in the axis plane,
+    the taper t) or None when too few points support it."""
+    s, uv, _, _ = axis_frame(p, axis, hb)
+    sel = (s >= span[0]) & (s <= span[1])
+    s, uv = s[sel], uv[sel]
+    x = np.array([start.cx, start.cy, 0.0, 0.0, start.r, 0.0])
+
+    def resid(x):
+        dx = uv[:, 0] - x[0] - x[2] * s
+        dy = uv[:, 1] - x[1] - x[3] * s
+        d = np.maximum(np.hypot(dx, dy), 1e-9)
+        return d - x[4] - x[5] * s, dx / d, dy / d
+
+    e, _, _ = resid(x)
+    inl = np.abs(e) <= 2 * band
+    if inl.sum() < 20:
+        return None
+    for it in range(iterations):
+        e, ux, uy = resid(x)
+        J = np.column_stack([-ux, -uy, -ux * s, -uy * s, -np.ones_like(s), -s])[inl]
+        try:
+            step = np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), -J.T @ e[inl])
+        except np.linalg.LinAlgError:
+            return None
+        x = x + step
+        e, _, _ = resid(x)
+        med = np.median(e[inl])
+        sigma = max(1.4826 * np.median(np.abs(e[inl] - med)), 0.002)
+        new = (e >= med - k * sigma) & (e <= med + k_out * sigma)
+        phi = np.arctan2(uv[:, 1] - x[1] - x[3] * s, uv[:, 0] - x[0] - x[2] * s)
+        new[new] &= trim_arc_edges(phi[new])
+        if new.sum() < 20:
+            return None
+        if np.array_equal(new, inl) and np.abs(step).max() < 1e-5:
+            break
+        inl = new
+    e, _, _ = resid(x)
+    phi = np.arctan2(uv[inl, 1] - x[1] - x[3] * s[inl], uv[inl, 0] - x[0] - x[2] * s[inl])
+    arc = arc_coverage_deg(np.column_stack([np.cos(phi), np.sin(phi)]), 0.0, 0.0)
+    return Circle(float(x[0]), float(x[1]), float(abs(x[4])), float(np.sqrt(np.mean(e[inl] ** 2))),
+                  int(inl.sum()), arc), float(x[5])
+
+
+def dbh_tapered(p: np.ndarray, axis: StemAxis, c: Circle, slices: list[StemSlice], z0: float,
+                cfg: Config, band: float, span: tuple[float, float] = (-0.4, 0.8)) -> Circle | None:
+    """Step 3g: the breast-height circle from the tapered section (``fit_tapered_section``)
+    on the axis through the slab circle ``c``, started at the median radius of the tracked
+    slices in the section (a shrub against one slab does not move it); None when the fit
+    does not support a radius within 15 % of that start."""
+    hb = cfg.measure.breast_height_m
+    ax = StemAxis(axis.x0, axis.y0, axis.bx, axis.by, z0, axis.h_top)
+    shift = np.array([c.cx, c.cy]) - ax.xy(hb)
+    ax.x0 += shift[0]
+    ax.y0 += shift[1]
+    r_sl = [q.r for q in slices if span[0] <= q.h - hb <= span[1]]
+    r0 = float(np.median(r_sl)) if len(r_sl) >= 3 else c.r
+    fit = fit_tapered_section(p, ax, Circle(0.0, 0.0, r0, c.rmse, c.n, c.arc_deg), hb, band,
+                              cfg.measure.outlier_sigma, DBH_K_OUT, span)
+    if fit is None:
+        return None
+    t, _ = fit
+    if abs(t.r - r0) > max(0.15 * r0, 0.01) or np.hypot(t.cx, t.cy) > 0.25 * r0 + 0.01:
+        return None
+    _, _, c3, E = axis_frame(np.zeros((1, 3)), ax, hb)
+    centre = c3 + t.cx * E[0] + t.cy * E[1]
+    u = ax.direction
+    centre = centre + u * ((c3[2] - centre[2]) / u[2])
+    return Circle(float(centre[0]), float(centre[1]), t.r, t.rmse, t.n, t.arc_deg)
 
 
 def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
@@ -497,6 +618,83 @@ def remove_duplicates(ms: list[StemMeasurement]) -> list[StemMeasurement]:
     return [ms[i] for i in sorted(kept)]
 
 
+def _stem_at(c: Circle, axis: StemAxis, slices: list[StemSlice], agreement: float, col: np.ndarray,
+             ground, cfg: Config) -> StemMeasurement | None:
+    """The measurement of a stem whose breast-height circle is ``c``: the local ground at
+    the measured centre and the axis moved through it; None outside the DBH range."""
+    m = cfg.measure
+    if 200 * c.r < cfg.stems.min_dbh_cm or 200 * c.r > cfg.stems.max_dbh_cm:
+        return None
+    axis.z0 = float(ground.z_at(np.array([[c.cx, c.cy]]))[0])
+    shift = np.array([c.cx, c.cy]) - axis.xy(m.breast_height_m)
+    axis.x0 += shift[0]
+    axis.y0 += shift[1]
+    sm = StemMeasurement(axis, c, slices, agreement, column=col)
+    sm.quality = stem_quality(c, agreement)
+    return sm
+
+
+def _theil_sen(H: np.ndarray, R: np.ndarray) -> tuple[float, float]:
+    """Median-of-pairwise-slopes line R = a + b·H; returns (a, b)."""
+    i, j = np.triu_indices(len(H), 1)
+    ok = np.abs(H[j] - H[i]) > 1e-6
+    b = float(np.median((R[j] - R[i])[ok] / (H[j] - H[i])[ok])) if ok.any() else 0.0
+    return float(np.median(R - b * H)), b
+
+
+def plot_taper(measured: list[StemMeasurement], cfg: Config, span_m: float = 4.0) -> float | None:
+    """Step 3c: the plot's stem taper dr/dh (m of radius per m of height) just above breast
+    height: the median over the measured stems of their tracked radii's Theil–Sen slope over
+    ``span_m`` above breast height (None with fewer than three such stems)."""
+    hb = cfg.measure.breast_height_m
+    slopes = []
+    for sm in measured:
+        s = [q for q in sm.slices if hb <= q.h <= hb + span_m]
+        if len(s) >= 6 and np.ptp([q.h for q in s]) >= 0.5 * span_m:
+            slopes.append(_theil_sen(np.array([q.h for q in s]), np.array([q.r for q in s]))[1])
+    return float(np.clip(np.median(slopes), -0.03, 0.0)) if len(slopes) >= 3 else None
+
+
+def dbh_from_taper(slices: list[StemSlice], axis: StemAxis, taper: float, cfg: Config,
+                   min_length_m: float = 1.5, span_m: float = 2.0) -> Circle | None:
+    """Step 3d: the breast-height circle of a stem hidden there (a shrub or a neighbour in
+    front of it from every station): the radius of its lowest ``span_m`` of tracked slices
+    (Theil–Sen line with the plot taper as slope) carried down to breast height along the
+    plot taper, the centre on the axis. None when the stem was followed over less than
+    ``min_length_m`` (too little to tell a trunk from a branch)."""
+    if len(slices) < 5 or slices[-1].h - slices[0].h < min_length_m:
+        return None
+    hb = cfg.measure.breast_height_m
+    low = [q for q in slices if q.h <= slices[0].h + span_m]
+    H = np.array([q.h for q in low])
+    R = np.array([q.r for q in low])
+    r_bh = float(np.median(R - taper * (H - hb)))
+    x, y = axis.xy(hb)
+    return Circle(float(x), float(y), r_bh, float(np.median([q.rmse for q in low])),
+                  int(sum(q.n for q in low)), float(max(q.arc_deg for q in low)))
+
+
+def blend_with_taper(sm: StemMeasurement, taper: float | None, cfg: Config, span: tuple[float, float] = (0.5, 2.5),
+                     tolerance: float = 0.1) -> None:
+    """Step 3h: a second DBH from the stem just above breast height (tracked radii ``span``
+    m above it, carried down along the plot taper), where shrubs and mixed pixels at the foot
+    matter less. The two are averaged when they agree within ``tolerance`` (relative); when
+    they do not, the breast-height section was spoilt and the one from above is kept."""
+    hb = cfg.measure.breast_height_m
+    up = [q for q in sm.slices if span[0] <= q.h - hb <= span[1]]
+    if len(up) < 4:
+        return
+    own = [q for q in sm.slices if 0.0 <= q.h - hb <= 4.0]
+    if len(own) >= 8:  # the stem's own taper when it was followed far enough
+        taper = float(np.clip(_theil_sen(np.array([q.h for q in own]), np.array([q.r for q in own]))[1], -0.03, 0.0))
+    if taper is None:
+        return
+    r_up = float(np.median([q.r - taper * (q.h - hb) for q in up]))
+    r = 0.5 * (sm.dbh.r + r_up) if abs(sm.dbh.r - r_up) <= tolerance * r_up else r_up
+    c = sm.dbh
+    sm.dbh = Circle(c.cx, c.cy, r, c.rmse, c.n, c.arc_deg)
+
+
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
                   hag: np.ndarray | None = None, seed: int = 0,
                   progress: Callable[[int], None] | None = None) -> list[Tree]:
@@ -514,6 +712,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     index = ColumnIndex(xyz[:, :2])
     h_cloud = float(hag.max(initial=0.0))
     measured: list[StemMeasurement] = []
+    hidden = []  # stems without a breast-height section (found in an upper slice)
     for cand in candidates:
         if progress is not None:
             progress(1)
@@ -524,21 +723,39 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
         band = float(np.clip(1.5 * cand.spacing_m, 0.015, 0.04))
         slices = track_stem(p, h, cand, cfg, band, rng, h_cloud)
         axis = fit_axis(slices, z0, (LOWEST_SLICE_M, m.breast_height_m + 3.0))
-        r_track = float(np.median([s.r for s in slices if abs(s.h - m.breast_height_m) <= 0.6]))
-        c, agreement = dbh_along_stem(p, axis, r_track, cfg, band, rng)
+        if slices[-1].h - slices[0].h < MIN_TRACK_M:
+            continue  # an arc of a shrub or a sapling's crown, not a trunk
+        near_bh = [s.r for s in slices if abs(s.h - m.breast_height_m) <= 0.6]
+        c = None
+        if near_bh:
+            c, agreement = dbh_along_stem(p, axis, float(np.median(near_bh)), cfg, band, rng)
+            if c is not None:
+                c = dbh_tapered(p, axis, c, slices, z0, cfg, band) or c
         if c is None:
+            hidden.append((slices, axis, col))
             continue
-        # local ground at the measured centre, then the axis through the measured centre
-        z0 = float(ground.z_at(np.array([[c.cx, c.cy]]))[0])
-        axis.z0 = z0
-        shift = np.array([c.cx, c.cy]) - axis.xy(m.breast_height_m)
-        axis.x0 += shift[0]
-        axis.y0 += shift[1]
-        if 200 * c.r < cfg.stems.min_dbh_cm or 200 * c.r > cfg.stems.max_dbh_cm:
-            continue
-        sm = StemMeasurement(axis, c, slices, agreement, column=col)
-        sm.quality = stem_quality(c, agreement)
-        measured.append(sm)
+        sm = _stem_at(c, axis, slices, agreement, col, ground, cfg)
+        if sm is not None:
+            measured.append(sm)
+    taper = plot_taper(measured, cfg)
+    # a breast-height fit far rougher than the plot's bark (a shrub or a neighbour's branch
+    # across the slab) is replaced by the stem above it carried down along the taper
+    noise = float(np.median([sm.dbh.rmse for sm in measured])) if measured else np.inf
+    for sm in list(measured):
+        if sm.dbh.rmse > ROUGH_FACTOR * noise:
+            c = dbh_from_taper(sm.slices, sm.axis, 0.0 if taper is None else taper, cfg)
+            if c is not None:
+                measured.remove(sm)
+                hidden.append((sm.slices, sm.axis, sm.column))
+    for sm in measured:
+        blend_with_taper(sm, taper, cfg)
+    for slices, axis, col in hidden:
+        c = dbh_from_taper(slices, axis, 0.0 if taper is None else taper, cfg)
+        if c is not None:
+            sm = _stem_at(c, axis, slices, float("nan"), col, ground, cfg)
+            if sm is not None:
+                sm.quality *= 0.5  # extrapolated, not measured
+                measured.append(sm)
     measured = remove_duplicates(measured)
     candidates_spacing = float(np.median([c.spacing_m for c in candidates])) if candidates else 0.0
     if not measured:
