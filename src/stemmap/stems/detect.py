@@ -207,40 +207,95 @@ def opaque_ransac(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
     return hyp[0] if hyp else (None, np.zeros(len(xy), bool))
 
 
+def fast_median(a: np.ndarray) -> float:
+    """Median of a 1D array by ``np.partition`` (``np.median``'s overhead dominates the many
+    small fits of the tracking)."""
+    n = len(a)
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    q = np.partition(a, (k - 1, k))
+    return 0.5 * float(q[k - 1] + q[k])
+
+
+def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 15.0) -> np.ndarray:
+    """Mask of the points NOT at the tangent edges of their visible arcs. The angles ``phi``
+    (rad, about the stem centre) split into arcs at gaps wider than ``min_gap_deg``; the outer
+    ``fraction`` of each arc's extent (where the beam grazes the bark: mixed pixels, a widened
+    footprint) is masked out."""
+    n = len(phi)
+    if n < 10 or fraction <= 0:
+        return np.ones(n, bool)
+    order = np.argsort(phi)
+    a = phi[order]
+    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+    cut = gaps > np.radians(min_gap_deg)
+    keep = np.ones(n, bool)
+    if not cut.any():
+        return keep  # seen all round: no silhouette edges
+    # unroll so that the sequence starts after the widest gap
+    start = int(np.argmax(gaps)) + 1
+    roll = np.roll(np.arange(n), -start)
+    ang = np.unwrap(a[roll])
+    seg = np.r_[0, np.cumsum(cut[roll][:-1])]
+    nseg = int(seg[-1]) + 1
+    lo = np.full(nseg, np.inf)
+    hi = np.full(nseg, -np.inf)
+    np.minimum.at(lo, seg, ang)
+    np.maximum.at(hi, seg, ang)
+    w = fraction * (hi - lo)
+    edge = (ang < (lo + w)[seg]) | (ang > (hi - w)[seg])
+    keep[order[roll][edge]] = False
+    return keep
+
+
 def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float, k: float,
-                  iterations: int = 8, min_sigma: float = 0.002, k_out: float | None = None) -> Circle | None:
+                  iterations: int = 8, min_sigma: float = 0.002, k_out: float | None = None,
+                  trim: float = 0.0) -> Circle | None:
     """Geometric circle fit from a start circle: Gauss–Newton on the orthogonal distances with
     the analytic Jacobian, points beyond k·σ (MAD) rejected at every iteration, the first
     inliers those within ``band`` of the start. Cheap enough for every tracking slice.
     ``k_out`` (default k) bounds the outward residuals separately: mixed pixels and footprint
-    blooming at the silhouette lie outside the bark, never inside."""
+    blooming at the silhouette lie outside the bark, never inside. ``trim``: the outer
+    fraction of every visible arc (its tangent edges, see ``trim_arc_edges``) is left out."""
     cx, cy, r = start
-    inl = np.abs(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r) <= band
+    x, y = xy[:, 0], xy[:, 1]
+    inl = np.abs(np.hypot(x - cx, y - cy) - r) <= band
+    full = inl  # the inliers before the edge trimming: the arc seen
+    k_hi = k if k_out is None else k_out
     for _ in range(iterations):
         if inl.sum() < 5:
             return None
-        q = xy[inl]
-        dx, dy = q[:, 0] - cx, q[:, 1] - cy
+        dx, dy = x[inl] - cx, y[inl] - cy
         d = np.maximum(np.hypot(dx, dy), 1e-9)
         e = d - r
-        J = np.column_stack([-dx / d, -dy / d, -np.ones(len(q))])
+        ux, uy = dx / d, dy / d  # the Jacobian is −(ux, uy, 1): normal equations by sums
+        su, sv, suu, suv, svv = ux.sum(), uy.sum(), ux @ ux, ux @ uy, uy @ uy
+        A = np.array([[suu, suv, su], [suv, svv, sv], [su, sv, len(d)]]) + 1e-12 * np.eye(3)
         try:
-            step = np.linalg.solve(J.T @ J + 1e-12 * np.eye(3), -J.T @ e)
+            step = np.linalg.solve(A, np.array([ux @ e, uy @ e, e.sum()]))
         except np.linalg.LinAlgError:
             return None
         cx, cy, r = cx + step[0], cy + step[1], abs(r + step[2])
-        e_all = np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r
-        med = np.median(e_all[inl])
-        sigma = max(1.4826 * np.median(np.abs(e_all[inl] - med)), min_sigma)
-        new = (e_all >= med - k * sigma) & (e_all <= med + (k if k_out is None else k_out) * sigma)
-        if np.array_equal(new, inl) and np.abs(step).max() < 1e-5:
+        e_all = np.hypot(x - cx, y - cy) - r
+        ei = e_all[inl]
+        med = fast_median(ei)
+        sigma = max(1.4826 * fast_median(np.abs(ei - med)), min_sigma)
+        new = full_new = (e_all >= med - k * sigma) & (e_all <= med + k_hi * sigma)
+        if trim > 0:
+            new = full_new.copy()
+            new[new] &= trim_arc_edges(np.arctan2(y[new] - cy, x[new] - cx), trim)
+        full = full_new
+        if np.abs(step).max() < 1e-5 and np.array_equal(new, inl):
             break
         inl = new
     if inl.sum() < 5:
         return None
-    e = np.hypot(xy[inl, 0] - cx, xy[inl, 1] - cy) - r
+    e = np.hypot(x[inl] - cx, y[inl] - cy) - r
     return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(inl.sum()),
-                  arc_coverage_deg(xy[inl], cx, cy))
+                  arc_coverage_deg(xy[full | inl], cx, cy))
 
 
 def _sub_slice_circles(pts: np.ndarray, z_edges: np.ndarray, r_lo: float, r_hi: float,

@@ -33,7 +33,7 @@ from ..config import Config
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, arc_coverage_deg, fit_robust
 from ..inventory import Tree
-from .detect import StemCandidate, opaque_ransac, refine_circle
+from .detect import StemCandidate, fast_median, opaque_ransac, refine_circle, trim_arc_edges
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
 MIN_ARC_DEG = 60.0
@@ -42,6 +42,7 @@ MIN_TRACK_M = 1.0  # a trunk is followed over at least this height; a shrub's ar
 ROUGH_FACTOR = 3.0  # a DBH fit residual beyond this × the plot's median residual is spoilt  # consecutive failed slices that end the tracking
 COLUMN_REACH_M = 1.0  # points within r + this of the stem centre are the stem's column
 DBH_K_OUT = 2.0  # DBH fit: outward residuals beyond this many σ are rejected (mixed pixels)
+EDGE_TRIM = 0.1  # the final DBH fits leave out the outer 10 % of each visible arc (tangent edges)
 DBH_OFFSETS_M = np.array([-0.2, 0.0, 0.2, 0.4, 0.6])  # slabs for the DBH line, m from breast height
 CROWN_NEAR_M = 1.0  # crown base: the tree's own branches within this of the bark, m (farther
 # away a neighbour's crown may reach in)
@@ -110,8 +111,10 @@ class ColumnIndex:
         self.ny = int(ij[:, 1].max()) + 1 if len(xy) else 1
         key = ij[:, 0] * self.ny + ij[:, 1]
         self.order = np.argsort(key)
-        self.keys, self.start, counts = np.unique(key[self.order], return_index=True, return_counts=True)
-        self.end = self.start + counts
+        counts = np.bincount(key, minlength=1) if len(xy) else np.zeros(0, np.int64)
+        self.keys = np.flatnonzero(counts)  # occupied cells, sorted; their runs in ``order``
+        self.end = np.cumsum(counts)[self.keys]
+        self.start = self.end - counts[self.keys]
         self.xy = xy
 
     def query(self, x: float, y: float, radius: float) -> np.ndarray:
@@ -133,7 +136,9 @@ class ColumnIndex:
 def _fit_stem_circle(xy: np.ndarray, r_lo: float, r_hi: float, band: float, k: float,
                      rng: np.random.Generator, start: tuple[float, float, float] | None = None) -> Circle | None:
     """Circle of a stem slice: refined from the predicted ``start`` circle when given and
-    plausible, else opaque RANSAC (drops branches, shrubs, neighbours) and the refinement."""
+    plausible, else opaque RANSAC (drops branches, shrubs, neighbours) and the refinement.
+    (Edge trimming and the tighter outward bound here lost stems in the thin tracking
+    slices without reducing the bias of their radii; only the final DBH fits use them.)"""
     if len(xy) < 6:
         return None
     if start is not None:
@@ -254,7 +259,8 @@ def measure_dbh(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, band
     near = uv[np.abs(np.hypot(uv[:, 0] - c.cx, uv[:, 1] - c.cy) - c.r) <= max(2 * band, 3 * c.rmse)]
     if len(near) >= 6:
         c2, _ = fit_robust(near, k=m.outlier_sigma)
-        c2 = refine_circle(near, (c2.cx, c2.cy, c2.r), 2 * band, m.outlier_sigma, k_out=DBH_K_OUT) or c2
+        c2 = refine_circle(near, (c2.cx, c2.cy, c2.r), 2 * band, m.outlier_sigma, k_out=DBH_K_OUT,
+                           trim=EDGE_TRIM) or c2
         if abs(c2.r - c.r) <= max(0.1 * c.r, 0.01) and np.hypot(c2.cx - c.cx, c2.cy - c.cy) <= 0.1 * c.r + 0.01:
             c = c2
     if c.arc_deg < MIN_ARC_DEG * 0.75:
@@ -310,35 +316,6 @@ def axis_frame(p: np.ndarray, axis: StemAxis, h: float) -> tuple[np.ndarray, np.
     return d @ u, np.column_stack([d @ e1, d @ e2]), c3, np.stack([e1, e2])
 
 
-def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 15.0) -> np.ndarray:
-    """Step 3e: mask of the points NOT at the tangent edges of their visible arcs. The
-    angles ``phi`` (rad, about the stem centre) split into arcs at gaps wider than
-    ``min_gap_deg``; the outer ``fraction`` of each arc's extent (where the beam grazes the
-    bark: mixed pixels, a widened footprint) is masked out."""
-    n = len(phi)
-    if n < 10:
-        return np.ones(n, bool)
-    order = np.argsort(phi)
-    a = phi[order]
-    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
-    cut = gaps > np.radians(min_gap_deg)
-    keep = np.ones(n, bool)
-    if not cut.any():
-        return keep  # seen all round: no silhouette edges
-    # unroll so that the sequence starts after the widest gap
-    start = int(np.argmax(gaps)) + 1
-    idx = np.roll(np.arange(n), -start)
-    ang = np.unwrap(a[idx])
-    seg = np.r_[0, np.cumsum(cut[np.roll(np.arange(n), -start)][:-1])]
-    for k in np.unique(seg):
-        m = seg == k
-        lo, hi = ang[m].min(), ang[m].max()
-        w = fraction * (hi - lo)
-        edge = (ang[m] < lo + w) | (ang[m] > hi - w)
-        keep[order[idx[m]][edge]] = False
-    return keep
-
-
 def fit_tapered_section(p: np.ndarray, axis: StemAxis, start: Circle, hb: float, band: float,
                         k: float, k_out: float, span: tuple[float, float] = (-0.4, 0.8),
                         iterations: int = 12) -> tuple[Circle, float] | None:
@@ -373,11 +350,11 @@ def fit_tapered_section(p: np.ndarray, axis: StemAxis, start: Circle, hb: float,
             return None
         x = x + step
         e, _, _ = resid(x)
-        med = np.median(e[inl])
-        sigma = max(1.4826 * np.median(np.abs(e[inl] - med)), 0.002)
+        med = fast_median(e[inl])
+        sigma = max(1.4826 * fast_median(np.abs(e[inl] - med)), 0.002)
         new = (e >= med - k * sigma) & (e <= med + k_out * sigma)
         phi = np.arctan2(uv[:, 1] - x[1] - x[3] * s, uv[:, 0] - x[0] - x[2] * s)
-        new[new] &= trim_arc_edges(phi[new])
+        new[new] &= trim_arc_edges(phi[new], EDGE_TRIM)
         if new.sum() < 20:
             return None
         if np.array_equal(new, inl) and np.abs(step).max() < 1e-5:
