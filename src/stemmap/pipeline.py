@@ -84,8 +84,11 @@ def register(clouds: list[Cloud], cfg: Config, steps: Steps):
 
 def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
     """Area covered by the scan: occupied cells of a 1 m grid."""
-    ij = np.unique(np.floor(xyz[:, :2] / cell).astype(np.int64), axis=0)
-    return float(len(ij) * cell * cell)
+    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    occupied = np.zeros(ij.max(axis=0) + 1, bool)
+    occupied[ij[:, 0], ij[:, 1]] = True
+    return float(occupied.sum() * cell * cell)
 
 
 def stand_area_m2(trees: list[Tree]) -> float:
