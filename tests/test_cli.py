@@ -87,3 +87,27 @@ def test_help_lists_units():
     assert r.exit_code == 0 and "radius, m (default" in flat
     r = run("simulate", "--help")
     assert "degrees" in " ".join(r.output.replace("│", " ").split())
+
+
+def test_station_with_no_trees_is_named(tmp_path):
+    rng = np.random.default_rng(1)
+    files = []
+    for k in (1, 2):
+        xy = rng.uniform(-15, 15, (60_000, 2))
+        p = tmp_path / f"bare_{k}.ply"
+        write_cloud(p, Cloud(np.column_stack([xy, 0.1 * xy[:, 0] + rng.normal(0, 0.01, len(xy))])))
+        files.append(p)
+    out = tmp_path / "out"
+    r = run("inventory", *files, "-o", out, "--quiet")
+    one_line_error(r, "no stems", "bare_1.ply")
+    assert not out.exists()
+
+
+def test_single_cloud_without_stems_says_why(tmp_path):
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 10, (50_000, 2))
+    p = tmp_path / "lawn.ply"
+    write_cloud(p, Cloud(np.column_stack([xy, rng.normal(0, 0.01, len(xy))])))
+    r = run("inventory", p, "-o", tmp_path / "out", "--quiet")
+    one_line_error(r, "above ground")
+    assert not (tmp_path / "out").exists()
