@@ -109,5 +109,5 @@ def test_single_cloud_without_stems_says_why(tmp_path):
     p = tmp_path / "lawn.ply"
     write_cloud(p, Cloud(np.column_stack([xy, rng.normal(0, 0.01, len(xy))])))
     r = run("inventory", p, "-o", tmp_path / "out", "--quiet")
-    one_line_error(r, "above ground")
+    one_line_error(r, "lawn.ply", "no trees found", "above ground")
     assert not (tmp_path / "out").exists()

@@ -155,10 +155,14 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             with steps.step("Fitting the ground"):
                 ground = fit_ground(xyz, cfg.terrain)
                 hag = ground.height_above(xyz)
-            with steps.step("Detecting stems"):
-                candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
-            with steps.step("Measuring stems", total=len(candidates)) as advance:
-                trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance)
+            where = Path(cloud.source).name if reg is None else f"registered cloud of {len(clouds)} stations"
+            try:
+                with steps.step("Detecting stems"):
+                    candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
+                with steps.step("Measuring stems", total=len(candidates)) as advance:
+                    trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance)
+            except NoTreesError as exc:
+                raise NoTreesError(f"{where}: no trees found: {exc}") from None
             if plot and plot.radius_m:
                 area, area_method = np.pi * plot.radius_m ** 2, "plot circle"
             else:
