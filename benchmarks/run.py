@@ -169,21 +169,15 @@ def merge_stations(sim_dir: Path, merged: Path) -> int:
     """All stations of a simulated plot in station_01's frame, by the TRUE poses; → one LAZ."""
     import csv
 
-    from stemmap.cloud import Cloud
     from stemmap.io import read_cloud, write_cloud
-    from stemmap.pipeline import to_frame
+    from stemmap.register import Registration, merge_stations as merge
 
     with open(sim_dir / "truth_stations.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     clouds = [read_cloud(sim_dir / r["file"]) for r in rows]
-    offset = clouds[0].offset
-    parts = []
-    for r, c in zip(rows, clouds):
-        T = np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)])
-        p = to_frame(c, T, offset)
-        p.attrs = {}
-        parts.append(p)
-    cloud = Cloud.concat(parts)
+    poses = [np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)]) for r in rows]
+    cloud = merge(clouds, Registration(poses, [r["file"] for r in rows], []))
+    cloud.attrs = {}
     write_cloud(merged, cloud)
     return len(cloud)
 

@@ -58,28 +58,13 @@ def read_stations(paths: list[Path], steps: Steps) -> list[Cloud]:
     return clouds
 
 
-def to_frame(cloud: Cloud, T: np.ndarray, offset: np.ndarray) -> Cloud:
-    """Map a station's (absolute) coordinates by T into the output frame, relative to ``offset``."""
-    xyz = cloud.xyz @ T[:3, :3].T + (T[:3, :3] @ cloud.offset + T[:3, 3] - offset)
-    return Cloud(xyz, offset.copy(), dict(cloud.attrs), cloud.crs, cloud.source)
-
-
 def register(clouds: list[Cloud], cfg: Config, steps: Steps):
     """Register every station into the frame of the first; returns (registration, merged cloud)."""
-    from .register.stations import register_stations
+    from .register.stations import merge_stations, register_stations
 
     with steps.step(f"Registering {len(clouds)} stations", total=len(clouds)) as advance:
         reg = register_stations(clouds, cfg, progress=advance)
-    offset = clouds[0].offset
-    parts = []
-    for k, (c, T) in enumerate(zip(clouds, reg.poses)):
-        part = to_frame(c, T, offset)
-        part.attrs = {kk: v for kk, v in part.attrs.items() if kk in ("intensity",)}
-        part.attrs["point_source_id"] = np.full(len(c), k + 1, np.uint16)
-        parts.append(part)
-    merged = Cloud.concat(parts)
-    merged.source = ",".join(c.source for c in clouds)
-    return reg, merged
+    return reg, merge_stations(clouds, reg)
 
 
 def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:

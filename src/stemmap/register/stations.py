@@ -386,10 +386,16 @@ def _chain(n: int, poses: list[np.ndarray], edges: dict) -> list[np.ndarray]:
 
 
 def merge_stations(clouds: list[Cloud], reg: Registration) -> Cloud:
-    """All stations' points in the first file's frame (relative to its offset)."""
+    """All stations' points in the first file's frame (relative to its offset), with their
+    intensity where every station has one and the station number as ``point_source_id``."""
     off = clouds[0].offset
     parts = []
-    for c, T in zip(clouds, reg.poses):
+    for k, (c, T) in enumerate(zip(clouds, reg.poses)):
         xyz = c.xyz @ T[:3, :3].T + (T[:3, :3] @ c.offset + T[:3, 3] - off)
-        parts.append(Cloud(xyz, off.copy(), {}, c.crs, c.source))
-    return Cloud.concat(parts)
+        attrs = {"point_source_id": np.full(len(c), k + 1, np.uint16)}
+        if "intensity" in c.attrs:
+            attrs["intensity"] = c.attrs["intensity"]
+        parts.append(Cloud(xyz, off.copy(), attrs, c.crs, c.source))
+    merged = Cloud.concat(parts)
+    merged.source = ",".join(c.source for c in clouds)
+    return merged
