@@ -345,3 +345,41 @@ def test_stem_hidden_at_breast_height_found_above():
         t, d = nearest(trees, tr["x"], tr["y"])
         assert d < 0.03
         assert abs(t.dbh_cm - tr["dbh_cm"]) <= 0.8, (tr, t.dbh_cm)
+
+
+def test_fast_fit_helpers_match_their_references():
+    """The speed-ups of the small fits give the numbers of the plain numpy versions."""
+    from stemmap.geometry.circle import arc_coverage_deg
+    from stemmap.stems.detect import _arc_deg, _solve3, iter_ransac_hypotheses, ransac_hypotheses
+    from stemmap.stems.measure import ColumnIndex, robust_start
+
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(3, 3))
+    A = M @ M.T + np.eye(3)
+    b = rng.normal(size=3)
+    step = _solve3(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2], *b)
+    assert np.allclose(step, np.linalg.solve(A, b), atol=1e-9)
+    # arc coverage by bincount == by np.unique
+    phi = rng.uniform(0.3, 2.4, 200)
+    d = np.column_stack([np.cos(phi), np.sin(phi)]) * 0.2
+    assert _arc_deg(d[:, 0], d[:, 1]) == arc_coverage_deg(d + [1.0, 2.0], 1.0, 2.0)
+    # the lazy hypotheses are the listed ones
+    ang = rng.uniform(0, 2 * np.pi, 300)
+    xy = np.column_stack([0.15 * np.cos(ang), 0.15 * np.sin(ang)]) + rng.normal(0, 0.002, (300, 2))
+    xy = np.vstack([xy, rng.uniform(-0.5, 0.5, (100, 2))])
+    lazy = list(iter_ransac_hypotheses(xy, 0.01, 0.03, 0.5, np.random.default_rng(1), 300, top=3))
+    listed = ransac_hypotheses(xy, 0.01, 0.03, 0.5, np.random.default_rng(1), 300, top=3)
+    assert [(c.cx, c.cy, c.r) for c, _ in lazy] == [(c.cx, c.cy, c.r) for c, _ in listed]
+    assert abs(listed[0][0].r - 0.15) < 0.002
+    # robust start: a 15 cm arc with 10 % clutter outside it
+    arc = np.column_stack([0.15 * np.cos(ang[:150] / 2), 0.15 * np.sin(ang[:150] / 2)])
+    arc = arc + rng.normal(0, 0.002, arc.shape)
+    clutter = arc[:15] * 1.3
+    c = robust_start(np.vstack([arc, clutter]), 2.5)
+    assert abs(c.r - 0.15) < 0.003 and np.hypot(c.cx, c.cy) < 0.003
+    # the column index returns exactly the points within the radius
+    pts = rng.uniform(0, 10, (5000, 2))
+    idx = ColumnIndex(pts)
+    got = np.sort(idx.query(4.2, 6.1, 1.3))
+    want = np.flatnonzero(np.hypot(pts[:, 0] - 4.2, pts[:, 1] - 6.1) <= 1.3)
+    assert np.array_equal(got, want)

@@ -24,7 +24,9 @@ The steps, after the usual TLS trunk-detection recipe (slice, filter, cluster, f
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from statistics import median  # (faster than np.median on tiny lists)
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -124,7 +126,7 @@ def vertical_surface_mask(xyz: np.ndarray, k: int = 10, max_nz: float = 0.5) -> 
     n = len(xyz)
     if n <= k:
         return np.ones(n, bool)
-    _, nb = cKDTree(xyz).query(xyz, k=k)
+    _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
     p = xyz[nb] - xyz[nb].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", p, p) / k
     _, vec = np.linalg.eigh(cov)
@@ -144,22 +146,29 @@ def euclidean_clusters(xyz: np.ndarray, distance: float) -> tuple[int, np.ndarra
 
 def ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
                       rng: np.random.Generator, iterations: int = 300, top: int = 1) -> list:
+    """Step 5a (see ``iter_ransac_hypotheses``): the list of up to ``top`` best circles."""
+    return list(iter_ransac_hypotheses(xy, band, r_lo, r_hi, rng, iterations, top))
+
+
+def iter_ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
+                           rng: np.random.Generator, iterations: int = 300, top: int = 1):
     """Step 5a: RANSAC for an OPAQUE circle: score = the MSAC support (Σ 1 − (e/band)² over the
     points within ``band``; a tight fit beats a loose one through more points) minus
     twice the points well inside it (a trunk hides its inside; a large circle threaded
     through a cluster of twigs or a shrub does not). Half the 3-point hypotheses are drawn
     from a point's 40 nearest neighbours, so small stems beside big clutter are tried too.
-    Returns up to ``top`` distinct best circles, each refined by geometric least squares on
-    its band (Gauss–Newton), with the band mask: [(circle, mask), ...]."""
+    Yields up to ``top`` distinct best circles, best first, each refined by geometric least
+    squares on its band (Gauss–Newton), with the band mask: (circle, mask). Lazy: a caller
+    that stops at the first good one refines no more (all random draws happen up front)."""
     n = len(xy)
     if n < 3:
-        return []
+        return
     k = min(40, n)
-    _, nb = cKDTree(xy).query(xy, k=k)
-    nb = nb.reshape(n, k)
     i0 = rng.integers(0, n, iterations)
+    _, nb = cKDTree(xy).query(xy[i0], k=k)  # the neighbours of the drawn points only
+    nb = nb.reshape(iterations, k)
     loc = rng.random(iterations) < 0.5
-    j = np.where(loc[:, None], nb[i0][np.arange(iterations)[:, None], rng.integers(1, k, (iterations, 2))],
+    j = np.where(loc[:, None], nb[np.arange(iterations)[:, None], rng.integers(1, k, (iterations, 2))],
                  rng.integers(0, n, (iterations, 2)))
     a, b, c = xy[i0], xy[j[:, 0]], xy[j[:, 1]]
     d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
@@ -170,7 +179,7 @@ def ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
     r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
     ok = (np.abs(d) > 1e-12) & np.isfinite(r) & (r >= r_lo) & (r <= r_hi)
     if not ok.any():
-        return []
+        return
     ux, uy, r = ux[ok], uy[ok], r[ok]
     score = np.empty(len(r))
     for s0 in range(0, len(r), 64):  # chunks bound the memory
@@ -179,14 +188,16 @@ def ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
         e = (dist - rr) / band
         inner = np.maximum(0.7 * rr - band, 0.5 * rr)
         score[s0:s0 + 64] = np.clip(1 - e * e, 0, None).sum(1) - 2 * (dist < inner).sum(1)
-    out = []
+    n_out = 0
     taken: list[tuple[float, float, float]] = []
-    for best in np.argsort(-score):
-        if len(out) >= top or score[best] <= 0:
+    order = np.argsort(-score)
+    order = order[score[order] > 0]
+    for best, bx, by, br in zip(order.tolist(), ux[order].tolist(), uy[order].tolist(), r[order].tolist()):
+        if n_out >= top:
             break
-        if any(np.hypot(ux[best] - x, uy[best] - y) < 0.5 * max(r[best], rr) for x, y, rr in taken):
+        if any(math.hypot(bx - x, by - y) < 0.5 * max(br, rr) for x, y, rr in taken):
             continue  # the same circle again
-        taken.append((ux[best], uy[best], r[best]))
+        taken.append((bx, by, br))
         inl = np.abs(residuals(xy, ux[best], uy[best], r[best])) <= band
         if inl.sum() < 3:
             continue
@@ -196,8 +207,8 @@ def ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
         inl = np.abs(residuals(xy, circ.cx, circ.cy, circ.r)) <= band
         circ.n = int(inl.sum())
         if r_lo <= circ.r <= r_hi:
-            out.append((circ, inl))
-    return out
+            n_out += 1
+            yield circ, inl
 
 
 def opaque_ransac(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
@@ -253,49 +264,85 @@ def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 
 
 def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float, k: float,
                   iterations: int = 8, min_sigma: float = 0.002, k_out: float | None = None,
-                  trim: float = 0.0) -> Circle | None:
+                  trim: float = 0.0, tol: float = 1e-5) -> Circle | None:
     """Geometric circle fit from a start circle: Gauss–Newton on the orthogonal distances with
     the analytic Jacobian, points beyond k·σ (MAD) rejected at every iteration, the first
     inliers those within ``band`` of the start. Cheap enough for every tracking slice.
     ``k_out`` (default k) bounds the outward residuals separately: mixed pixels and footprint
     blooming at the silhouette lie outside the bark, never inside. ``trim``: the outer
-    fraction of every visible arc (its tangent edges, see ``trim_arc_edges``) is left out."""
+    fraction of every visible arc (its tangent edges, see ``trim_arc_edges``) is left out.
+    Stops when a step moves the circle by less than ``tol`` (m) and the inliers stay."""
     cx, cy, r = start
-    x, y = xy[:, 0], xy[:, 1]
-    inl = np.abs(np.hypot(x - cx, y - cy) - r) <= band
+    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    dxa, dya = x - cx, y - cy  # offsets from the current centre (reused by the next step)
+    da = np.hypot(dxa, dya)
+    inl = np.abs(da - r) <= band
     full = inl  # the inliers before the edge trimming: the arc seen
     k_hi = k if k_out is None else k_out
+    n_in = np.count_nonzero(inl)
     for _ in range(iterations):
-        if inl.sum() < 5:
+        if n_in < 5:
             return None
-        dx, dy = x[inl] - cx, y[inl] - cy
-        d = np.maximum(np.hypot(dx, dy), 1e-9)
+        dx, dy = dxa[inl], dya[inl]
+        d = np.maximum(da[inl], 1e-9)
         e = d - r
         ux, uy = dx / d, dy / d  # the Jacobian is −(ux, uy, 1): normal equations by sums
-        su, sv, suu, suv, svv = ux.sum(), uy.sum(), ux @ ux, ux @ uy, uy @ uy
-        A = np.array([[suu, suv, su], [suv, svv, sv], [su, sv, len(d)]]) + 1e-12 * np.eye(3)
-        try:
-            step = np.linalg.solve(A, np.array([ux @ e, uy @ e, e.sum()]))
-        except np.linalg.LinAlgError:
+        step = _solve3(float(ux @ ux), float(ux @ uy), float(ux.sum()), float(uy @ uy), float(uy.sum()),
+                       float(n_in), float(ux @ e), float(uy @ e), float(e.sum()))
+        if step is None:
             return None
         cx, cy, r = cx + step[0], cy + step[1], abs(r + step[2])
-        e_all = np.hypot(x - cx, y - cy) - r
+        dxa, dya = x - cx, y - cy
+        da = np.hypot(dxa, dya)
+        e_all = da - r
         ei = e_all[inl]
         med = fast_median(ei)
         sigma = max(1.4826 * fast_median(np.abs(ei - med)), min_sigma)
         new = full_new = (e_all >= med - k * sigma) & (e_all <= med + k_hi * sigma)
         if trim > 0:
             new = full_new.copy()
-            new[new] &= trim_arc_edges(np.arctan2(y[new] - cy, x[new] - cx), trim)
+            new[new] &= trim_arc_edges(np.arctan2(dya[new], dxa[new]), trim)
         full = full_new
-        if np.abs(step).max() < 1e-5 and np.array_equal(new, inl):
+        n_new = np.count_nonzero(new)
+        if (max(abs(step[0]), abs(step[1]), abs(step[2])) < tol and n_new == n_in
+                and np.array_equal(new, inl)):
             break
-        inl = new
-    if inl.sum() < 5:
+        inl, n_in = new, n_new
+    if n_in < 5:
         return None
-    e = np.hypot(x[inl] - cx, y[inl] - cy) - r
-    return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(inl.sum()),
-                  arc_coverage_deg(xy[full | inl], cx, cy))
+    e = da[inl] - r
+    arc = full | inl
+    return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(n_in),
+                  _arc_deg(dxa[arc], dya[arc]))
+
+
+def _arc_deg(dx: np.ndarray, dy: np.ndarray, bins: int = 36) -> float:
+    """``arc_coverage_deg`` of the offsets (dx, dy) from the centre (occupied 10° bins by
+    ``np.bincount``: faster than ``np.unique`` on the small arrays of the fits)."""
+    if len(dx) == 0:
+        return 0.0
+    b = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    return 360.0 * np.count_nonzero(np.bincount(b, minlength=bins)) / bins
+
+
+def _solve3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: float,
+            b1: float, b2: float, b3: float) -> tuple[float, float, float] | None:
+    """The symmetric 3×3 system of the circle's normal equations by Cramer's rule (in plain
+    floats: ``np.linalg.solve``'s overhead dominates the thousands of small fits)."""
+    a11 += 1e-12
+    a22 += 1e-12
+    a33 += 1e-12
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    if not abs(det) > 1e-300:
+        return None
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    return ((c11 * b1 + c12 * b2 + c13 * b3) / det, (c12 * b1 + c22 * b2 + c23 * b3) / det,
+            (c13 * b1 + c23 * b2 + c33 * b3) / det)
 
 
 def _sub_slice_circles(pts: np.ndarray, z_edges: np.ndarray, r_lo: float, r_hi: float,
@@ -341,7 +388,7 @@ def stem_circles(pts: np.ndarray, hag: np.ndarray, cfg: StemsConfig, spacing: fl
         idx = np.flatnonzero(left)
         stem = None
         # the best few distinct circles: a shrub's circle may outscore the trunk beside it
-        for c0, inl0 in ransac_hypotheses(pts[idx, :2], band, r_lo, r_hi, rng, 300, top=8):
+        for c0, inl0 in iter_ransac_hypotheses(pts[idx, :2], band, r_lo, r_hi, rng, 300, top=8):
             if inl0.sum() < min_points:
                 continue
             stem = _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi,
@@ -370,7 +417,7 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
     if len(good) < max(2, SUB_SLICES - 1):
         return None
     radii = np.array([c.r for c in good])
-    if radii.max() - radii.min() > 0.35 * np.median(radii) + 0.01:  # partial arcs: loose radii
+    if radii.max() - radii.min() > 0.35 * median(radii) + 0.01:  # partial arcs: loose radii
         return None
     n_inl = int(sum(c.n for c in good))
     # empty inside: slice points well within the circle (per sub-slice centre)
@@ -384,8 +431,8 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
     arc = max(c.arc_deg for c in good)
     if arc < MIN_ARC_DEG:
         return None
-    return StemCandidate(float(np.median([c.cx for c in good])), float(np.median([c.cy for c in good])),
-                         float(np.median(radii)), n_inl,
+    return StemCandidate(float(median([c.cx for c in good])), float(median([c.cy for c in good])),
+                         float(median(radii)), n_inl,
                          float(np.sqrt(np.mean([c.rmse ** 2 for c in good]))), float(arc), spacing,
                          [c.r if c is not None else float("nan") for c in subs])
 

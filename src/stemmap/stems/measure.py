@@ -23,6 +23,7 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from statistics import median
 from typing import Callable
 
 import numpy as np
@@ -31,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..errors import NoTreesError
-from ..geometry.circle import Circle, arc_coverage_deg, fit_robust
+from ..geometry.circle import Circle, arc_coverage_deg, fit_algebraic
 from ..inventory import Tree
 from .detect import StemCandidate, fast_median, opaque_ransac, refine_circle, trim_arc_edges
 
@@ -106,10 +107,14 @@ class ColumnIndex:
 
     def __init__(self, xy: np.ndarray, cell: float = 0.5):
         self.cell = cell
-        self.lo = xy.min(axis=0) if len(xy) else np.zeros(2)
-        ij = np.floor((xy - self.lo) / cell).astype(np.int64)
-        self.ny = int(ij[:, 1].max()) + 1 if len(xy) else 1
-        key = ij[:, 0] * self.ny + ij[:, 1]
+        x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+        self.lo = np.array([x.min(), y.min()]) if len(xy) else np.zeros(2)
+        i = ((x - self.lo[0]) / cell).astype(np.int64)  # ≥ 0: floor
+        j = ((y - self.lo[1]) / cell).astype(np.int64)
+        self.ny = int(j.max()) + 1 if len(xy) else 1
+        key = i * self.ny + j
+        if len(xy) and (int(i.max()) + 1) * self.ny < 2 ** 31:
+            key = key.astype(np.int32)  # sorts twice as fast
         self.order = np.argsort(key)
         counts = np.bincount(key, minlength=1) if len(xy) else np.zeros(0, np.int64)
         self.keys = np.flatnonzero(counts)  # occupied cells, sorted; their runs in ``order``
@@ -187,7 +192,7 @@ def track_stem(p: np.ndarray, h: np.ndarray, cand: StemCandidate, cfg: Config, b
             q = q[np.hypot(q[:, 0] - px, q[:, 1] - py) <= 1.3 * last.r + margin]
             # the stem narrows upward (a whorl must not pass for a thicker stem) and may widen
             # downward (butt swell)
-            recent = float(np.median([s.r for s in track[-3:]]))
+            recent = float(median([s.r for s in track[-3:]]))  # (statistics: tiny lists)
             r_hi = 1.1 * recent + 0.005 if direction > 0 else 1.5 * last.r + 0.01
             c = _fit_stem_circle(q, 0.6 * last.r, r_hi, band, m.outlier_sigma, rng, (px, py, recent))
             ok = (c is not None and c.n >= 6 and c.arc_deg >= MIN_ARC_DEG and c.rmse <= 0.2 * c.r
@@ -240,6 +245,14 @@ def perpendicular_slab(p: np.ndarray, axis: StemAxis, h: float, half: float) -> 
     return np.column_stack([d[sel] @ e1, d[sel] @ e2]), c3, np.stack([e1, e2])
 
 
+def robust_start(xy: np.ndarray, k: float, min_sigma: float = 0.003) -> Circle:
+    """Step 3, start of the final DBH fit: the algebraic (Kåsa) circle of all points, then
+    geometric least squares with k·σ (MAD) rejection (``refine_circle`` from it; the
+    algebraic circle when that fails)."""
+    c0 = fit_algebraic(xy)
+    return refine_circle(xy, (c0.cx, c0.cy, c0.r), np.inf, k, iterations=5, min_sigma=min_sigma) or c0
+
+
 def measure_dbh(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, band: float,
                 rng: np.random.Generator, h: float | None = None) -> Circle | None:
     """Step 3: the circle in the slab perpendicular to the axis at breast height (or ``h``).
@@ -258,7 +271,7 @@ def measure_dbh(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, band
     # the final fit: algebraic start, geometric least squares, k·σ rejection
     near = uv[np.abs(np.hypot(uv[:, 0] - c.cx, uv[:, 1] - c.cy) - c.r) <= max(2 * band, 3 * c.rmse)]
     if len(near) >= 6:
-        c2, _ = fit_robust(near, k=m.outlier_sigma)
+        c2 = robust_start(near, m.outlier_sigma)
         c2 = refine_circle(near, (c2.cx, c2.cy, c2.r), 2 * band, m.outlier_sigma, k_out=DBH_K_OUT,
                            trim=EDGE_TRIM) or c2
         if abs(c2.r - c.r) <= max(0.1 * c.r, 0.01) and np.hypot(c2.cx - c.cx, c2.cy - c.cy) <= 0.1 * c.r + 0.01:
@@ -283,6 +296,13 @@ def dbh_along_stem(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, b
     diameter agreement (cm). Returns the breast-height circle with that radius."""
     hb = cfg.measure.breast_height_m
     hs = hb + DBH_OFFSETS_M
+    half = cfg.measure.dbh_slice_m
+    if hs.max() <= axis.h_top:  # the slabs' points (all slabs share the axis frame): fewer to cut
+        s, uv, _, _ = axis_frame(p, axis, hb)
+        norm = float(np.linalg.norm([axis.bx, axis.by, 1.0]))
+        near = ((s >= (hs.min() - hb) * norm - half - 1e-6) & (s <= (hs.max() - hb) * norm + half + 1e-6)
+                & (np.hypot(uv[:, 0], uv[:, 1]) <= 1.4 * r_guess + 0.05 + 1e-6))
+        p = p[near]
     cs = [measure_dbh(p, axis, r_guess, cfg, band, rng, h) for h in hs]
     ok = [i for i, c in enumerate(cs) if c is not None]
     if not ok:
@@ -395,22 +415,28 @@ def dbh_tapered(p: np.ndarray, axis: StemAxis, c: Circle, slices: list[StemSlice
 
 
 def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
-                   k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                   k: int = 4, cand: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest stem axis of each point (x, y, h) and the horizontal distance beyond the stem
-    surface; k nearest breast-height positions are the candidates."""
-    T = len(axes)
-    k = min(k, T)
-    base = np.array([a.xy(1.3) for a in axes])
-    _, cand = cKDTree(base).query(xyz_h[:, :2], k=k)
-    cand = cand.reshape(len(xyz_h), k)
+    surface; k nearest breast-height positions are the candidates (``cand``, (N, k): given
+    when already known, see ``axis_candidates``)."""
+    if cand is None:
+        cand = axis_candidates(xyz_h[:, :2], axes, k)
     par = np.array([[a.x0, a.y0, a.bx, a.by, a.h_top] for a in axes])
-    P = par[cand]  # (N, k, 5)
-    hh = np.minimum(xyz_h[:, 2:3], P[..., 4])
-    d = np.hypot(xyz_h[:, 0:1] - P[..., 0] - P[..., 2] * hh, xyz_h[:, 1:2] - P[..., 1] - P[..., 3] * hh)
-    d = d - radii[cand]
+    hh = np.minimum(xyz_h[:, 2:3], par[cand, 4])
+    dx = xyz_h[:, 0:1] - par[cand, 0] - par[cand, 2] * hh
+    dy = xyz_h[:, 1:2] - par[cand, 1] - par[cand, 3] * hh
+    d = np.hypot(dx, dy) - radii[cand]
     j = d.argmin(axis=1)
     rows = np.arange(len(xyz_h))
     return cand[rows, j], d[rows, j]
+
+
+def axis_candidates(xy: np.ndarray, axes: list[StemAxis], k: int = 4) -> np.ndarray:
+    """The k stems whose breast-height positions are nearest to each point, (N, k)."""
+    k = min(k, len(axes))
+    base = np.array([a.xy(1.3) for a in axes])
+    _, cand = cKDTree(base).query(xy, k=k, workers=-1)  # millions of points
+    return cand.reshape(len(xy), k)
 
 
 def crown_reach(h: np.ndarray) -> np.ndarray:
@@ -433,19 +459,21 @@ def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii:
     up = hag > cfg.measure.breast_height_m
     if not up.any():
         return heights, visible
-    q = xyz[up]
+    # 1D coordinate arrays: the column-wise ops on millions of points run contiguous
+    qx, qy, qz = xyz[up, 0], xyz[up, 1], xyz[up, 2]
     hq = hag[up]
-    ext = np.ptp(q[:, :2], axis=0)
+    lo = np.array([qx.min(), qy.min()])
+    ext = np.array([qx.max(), qy.max()]) - lo
     cell = max(0.2, float(ext.max()) / 3000.0)
-    lo = q[:, :2].min(axis=0)
-    ij = np.floor((q[:, :2] - lo) / cell).astype(np.int64)
-    nx, ny = ij.max(axis=0) + 1
-    key = ij[:, 0] * ny + ij[:, 1]
+    i_ = ((qx - lo[0]) / cell).astype(np.int64)  # ≥ 0: floor
+    j_ = ((qy - lo[1]) / cell).astype(np.int64)
+    nx, ny = int(i_.max()) + 1, int(j_.max()) + 1
+    key = i_ * ny + j_
     top = np.full(nx * ny, -np.inf)
-    np.maximum.at(top, key, q[:, 2])
+    np.maximum.at(top, key, qz)
     top_h = np.full(nx * ny, -np.inf)
     np.maximum.at(top_h, key, hq)
-    near_top = q[:, 2] >= top[key] - 1.0
+    near_top = qz >= top[key] - 1.0
     cnt = np.bincount(key[near_top], minlength=nx * ny)
     # spike removal: a cell with ≤ 1 return near its top and > 1 m above every neighbour
     grid = top.reshape(nx, ny)
@@ -474,7 +502,7 @@ def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii:
     cell_tree = np.full(nx * ny, -1)
     cell_tree[occ[ok]] = tree[ok]
     pt = cell_tree[key]
-    hit = (pt >= 0) & (q[:, 2] >= ztop[np.maximum(pt, 0)] - 1.0)
+    hit = (pt >= 0) & (qz >= ztop[np.maximum(pt, 0)] - 1.0)
     visible = np.bincount(pt[hit], minlength=T) >= 3
     return heights, visible
 
@@ -690,12 +718,17 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     h_cloud = float(hag.max(initial=0.0))
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
-    for cand in candidates:
+    z0s = ground.z_at(np.array([[c.x, c.y] for c in candidates]).reshape(-1, 2))
+    # the lowest height tracking and DBH look at (the lowest tracking slice): ground points
+    # below it are left out there (the crown base keeps the whole column: its voxel grid)
+    h_floor = LOWEST_SLICE_M - max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m)) - 1e-6
+    for cand, z0 in zip(candidates, z0s):
         if progress is not None:
             progress(1)
         col = index.query(cand.x, cand.y, cand.radius_m + COLUMN_REACH_M)
+        z0 = float(z0)
         p = xyz[col]
-        z0 = float(ground.z_at(np.array([[cand.x, cand.y]]))[0])
+        p = p[p[:, 2] - z0 >= h_floor]
         h = p[:, 2] - z0
         band = float(np.clip(1.5 * cand.spacing_m, 0.015, 0.04))
         slices = track_stem(p, h, cand, cfg, band, rng, h_cloud)
@@ -744,10 +777,19 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     radii = np.array([s.dbh.r for s in measured])
     heights, visible = assign_crowns(xyz, hag, axes, radii, cfg)
     trees: list[Tree] = []
+    # the candidate axes of every column point, once (the columns overlap)
+    in_col = np.zeros(len(xyz), bool)
+    for sm in measured:
+        in_col[sm.column] = True
+    union = np.flatnonzero(in_col)
+    where = np.zeros(len(xyz), np.int64)
+    where[union] = np.arange(len(union))
+    cand_all = axis_candidates(xyz[union, :2], axes)
     for t, sm in enumerate(measured):
         p = xyz[sm.column]
         h = p[:, 2] - sm.axis.z0
-        owner, _ = _axis_distance(np.column_stack([p[:, :2], h]), axes, radii)
+        owner, _ = _axis_distance(np.column_stack([p[:, :2], h]), axes, radii,
+                                  cand=cand_all[where[sm.column]])
         H = float(heights[t]) if np.isfinite(heights[t]) else None
         if H is not None and H < m.breast_height_m:
             H = None
