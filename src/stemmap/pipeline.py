@@ -68,10 +68,7 @@ def register(clouds: list[Cloud], cfg: Config, steps: Steps):
 
 
 def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
-    """Area covered by the scan: occupied cells of a 1 m grid (from every 8th point of large
-    clouds: a metre cell holds hundreds of points)."""
-    if len(xyz) > 1_000_000:
-        xyz = xyz[::8]
+    """Area covered by the scan: occupied cells of a 1 m grid."""
     ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
     ij -= ij.min(axis=0)
     occupied = np.zeros(ij.max(axis=0) + 1, bool)
