@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import LinearNDInterpolator
+from scipy.ndimage import map_coordinates
 from scipy.spatial import Delaunay, cKDTree
 
 from .config import TerrainConfig
@@ -121,19 +122,13 @@ class GroundModel:
     cell: float  # minima grid cell, m
 
     def z_at(self, xy: np.ndarray) -> np.ndarray:
-        """Ground height at planimetric positions (N, 2) by bilinear lookup."""
+        """Ground height at planimetric positions (N, 2) by bilinear lookup in the raster."""
         xy = np.atleast_2d(np.asarray(xy, float))[:, :2]
         nx, ny = self.grid.shape
         u = (xy[:, 0] - self.origin[0]) / self.step
         v = (xy[:, 1] - self.origin[1]) / self.step
-        inside = (u >= 0) & (v >= 0) & (u <= nx - 1) & (v <= ny - 1)
-        i = np.clip(np.floor(u).astype(np.int64), 0, nx - 2)
-        j = np.clip(np.floor(v).astype(np.int64), 0, ny - 2)
-        fu, fv = np.clip(u - i, 0, 1), np.clip(v - j, 0, 1)
-        g = self.grid
-        z = (g[i, j] * (1 - fu) * (1 - fv) + g[i + 1, j] * fu * (1 - fv)
-             + g[i, j + 1] * (1 - fu) * fv + g[i + 1, j + 1] * fu * fv)
-        out = ~inside | ~np.isfinite(z)
+        z = map_coordinates(self.grid, [u, v], order=1, mode="nearest")
+        out = (u < 0) | (v < 0) | (u > nx - 1) | (v > ny - 1) | ~np.isfinite(z)
         if out.any():
             z[out] = self._extrapolate(xy[out])
         return z
