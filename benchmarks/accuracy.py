@@ -17,19 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from stemmap.config import Config
-from stemmap.evaluate import run_evaluate_command
+from stemmap.evaluate import pose_errors, run_evaluate_command
 from stemmap.pipeline import inventory
 from stemmap.sim import load_truth, simulate
-
-
-def station_errors(poses: list[np.ndarray], truth: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Translation (m) and heading (deg) error of every station pose against the truth."""
-    dt, dyaw = [], []
-    for E, T in zip(poses, truth):
-        D = np.linalg.inv(T) @ E
-        dt.append(np.linalg.norm(D[:3, 3]))
-        dyaw.append(abs(np.degrees(np.arctan2(D[1, 0], D[0, 0]))))
-    return np.array(dt), np.array(dyaw)
 
 
 def run_seed(seed: int, work: Path) -> dict:
@@ -45,7 +35,7 @@ def run_seed(seed: int, work: Path) -> dict:
                               max_distance_m=15.0, min_dbh_cm=10.0, force=True)
     s = ev["summary"]
     poses = [np.array([[r[f"m{i}{j}"] for j in range(4)] for i in range(4)], float) for r in res.summary["stations"]]
-    dt, dyaw = station_errors(poses, load_truth(scans).matrices)
+    dt, dyaw = pose_errors(poses, load_truth(scans).matrices)
     return {"seed": seed, "n_reference": s["n_reference"], "n_matched": s["n_matched"],
             "detection": s["detection_rate"], "commission": s["commission_rate"],
             "dbh_rmse_cm": s["dbh_rmse_cm"], "dbh_bias_cm": s["dbh_bias_cm"],

@@ -10,9 +10,8 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
-
 from stemmap.config import Config
+from stemmap.evaluate import pose_errors
 from stemmap.io import read_cloud
 from stemmap.register.stations import register_stations
 from stemmap.sim import load_truth, simulate
@@ -34,12 +33,7 @@ def main():
         t0 = time.perf_counter()
         reg = register_stations(clouds, Config())
         times.append(time.perf_counter() - t0)
-    truth = load_truth(work)
-    dt, dyaw = [], []
-    for E, T in zip(reg.poses, truth.matrices):
-        D = np.linalg.inv(T) @ E
-        dt.append(np.linalg.norm(D[:3, 3]))
-        dyaw.append(abs(np.degrees(np.arctan2(D[1, 0], D[0, 0]))))
+    dt, dyaw = pose_errors(reg.poses, load_truth(work).matrices)
     n = [len(c) for c in clouds]
     print(f"points per station: {', '.join(f'{k/1e6:.2f} M' for k in n)}")
     print(f"registration wall time: median {statistics.median(times):.2f} s of {a.reps} ({', '.join(f'{t:.2f}' for t in times)})")

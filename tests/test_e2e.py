@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from stemmap.cli import app
+from stemmap.evaluate import pose_errors, read_station_poses
 from stemmap.sim import simulate
 from conftest import REAL_LAZ
 
@@ -29,18 +30,7 @@ def read_csv(p):
 
 def station_errors(stations_csv, truth_csv):
     """Translation (m) and heading (deg) error of every station against the truth matrices."""
-    def mats(p):
-        out = []
-        for r in read_csv(p):
-            out.append(np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)]))
-        return out
-    est, tru = mats(stations_csv), mats(truth_csv)
-    dt, dyaw = [], []
-    for E, T in zip(est, tru):
-        D = np.linalg.inv(T) @ E
-        dt.append(np.linalg.norm(D[:3, 3]))
-        dyaw.append(abs(np.degrees(np.arctan2(D[1, 0], D[0, 0]))))
-    return np.array(dt), np.array(dyaw)
+    return pose_errors(read_station_poses(stations_csv), read_station_poses(truth_csv))
 
 
 def test_two_stations_sharing_only_five_trees(tmp_path):

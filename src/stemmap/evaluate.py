@@ -259,6 +259,30 @@ def read_station_xy(stations) -> np.ndarray:
     return np.asarray(stations, float).reshape(len(stations), -1)[:, :2]
 
 
+def read_station_poses(path) -> list[np.ndarray]:
+    """The 4x4 station matrices (m00..m33) of a stations.csv / truth_stations.csv."""
+    path = Path(path)
+    header, rows, delim = _read_csv(path)
+    names = [f"m{i}{j}" for i in range(4) for j in range(4)]
+    missing = [c for c in names if c not in header]
+    if missing:
+        raise InputError(path, "missing column(s): " + ", ".join(missing))
+    idx = [header.index(c) for c in names]
+    return [np.array([_number(r[i], path, k, c, delim, True) for i, c in zip(idx, names)]).reshape(4, 4)
+            for k, r in rows]
+
+
+def pose_errors(poses: list[np.ndarray], truth: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Registration error of every station: translation (m) and heading (degrees) of
+    truth⁻¹ · estimate."""
+    dt, dyaw = [], []
+    for E, T in zip(poses, truth):
+        D = np.linalg.inv(T) @ E
+        dt.append(float(np.linalg.norm(D[:3, 3])))
+        dyaw.append(abs(float(np.degrees(np.arctan2(D[1, 0], D[0, 0])))))
+    return np.array(dt), np.array(dyaw)
+
+
 # ------------------------------------------------------------------------------- align, match
 def match_trees(det_xy: np.ndarray, ref_xy: np.ndarray, det_dbh: np.ndarray | None = None,
                 ref_dbh: np.ndarray | None = None, gate_m: float = 0.5,
