@@ -190,23 +190,18 @@ def station_files(sim_dir: Path) -> list[Path]:
 
 
 def truth_poses(sim_dir: Path) -> list[np.ndarray]:
-    import csv
+    from stemmap.evaluate import read_station_poses
 
-    with open(sim_dir / "truth_stations.csv", newline="") as f:
-        return [np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)])
-                for r in csv.DictReader(f)]
+    return read_station_poses(sim_dir / "truth_stations.csv")
 
 
 def pose_errors(poses: list, truth: list[np.ndarray]) -> dict:
-    """Largest translation (m) and rotation (deg) error of estimated against true poses."""
-    dt, dr = [], []
-    for P, T in zip(poses, truth):
-        P = np.asarray(P)
-        E = np.linalg.inv(T) @ P
-        dt.append(float(np.linalg.norm(P[:3, 3] - T[:3, 3])))
-        dr.append(math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(E[:3, :3]) - 1) / 2)))))
-    return {"max_translation_error_m": max(dt), "max_rotation_error_deg": max(dr),
-            "translation_errors_m": dt, "rotation_errors_deg": dr}
+    """Largest translation (m) and heading (deg) error of estimated against true poses."""
+    from stemmap.evaluate import pose_errors as errors
+
+    dt, dr = errors([np.asarray(P) for P in poses], truth)
+    return {"max_translation_error_m": float(dt.max()), "max_rotation_error_deg": float(dr.max()),
+            "translation_errors_m": dt.tolist(), "rotation_errors_deg": dr.tolist()}
 
 
 def simulate_plot(seed: int, sim_dir: Path, quick: bool) -> bool:
@@ -426,7 +421,7 @@ def markdown(report: dict) -> str:
     if regs:
         L += ["", "## stemmap registration of the raw stations", "",
               "| dataset | status | wall s | compute s | peak RSS MB | max translation error m "
-              "| max rotation error deg |", "|---|---|---:|---:|---:|---:|---:|"]
+              "| max heading error deg |", "|---|---|---:|---:|---:|---:|---:|"]
         for ds in regs:
             g = ds["registration"]
             e = g.get("pose_errors") or {}
