@@ -383,3 +383,24 @@ def test_fast_fit_helpers_match_their_references():
     got = np.sort(idx.query(4.2, 6.1, 1.3))
     want = np.flatnonzero(np.hypot(pts[:, 0] - 4.2, pts[:, 1] - 6.1) <= 1.3)
     assert np.array_equal(got, want)
+
+
+def test_neighbour_crown_over_the_axis_is_not_the_height():
+    """A short tree (top 10 m) whose tall neighbour's crown (top 18.5 m, 3.5 m away) reaches
+    over its axis and down into its crown: the height is its own top, the neighbour's its own."""
+    from stemmap.stems.measure import StemAxis, assign_crowns
+    rng = np.random.default_rng(3)
+    # A: a stem to 10 m with a dome crown of radius 1.5 m from 8.5 m
+    v = rng.uniform(-1, 1, (40000, 3))
+    v = v[np.linalg.norm(v, axis=1) <= 1] * 1.5
+    a = v[v[:, 2] >= 0] + [0.0, 0.0, 8.5]
+    # B: an ellipsoid crown, semi-axes 3 m across and 6.5 m up, centred 12 m above the ground
+    w = rng.uniform(-1, 1, (120000, 3))
+    w = w[np.linalg.norm(w, axis=1) <= 1] * [3.0, 3.0, 6.5] + [3.5, 0.0, 12.0]
+    stems = [np.column_stack([np.full(400, x) + 0.15, np.zeros(400), np.linspace(0, 9, 400)]) for x in (0.0, 3.5)]
+    xyz = np.vstack([a, w, *stems])
+    axes = [StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 5.0), StemAxis(3.5, 0.0, 0.0, 0.0, 0.0, 5.0)]
+    heights, visible = assign_crowns(xyz, xyz[:, 2].copy(), axes, np.array([0.15, 0.15]), Config())
+    assert abs(heights[0] - 10.0) <= 0.3  # was 16.8: the neighbour's crown over the axis
+    assert abs(heights[1] - 18.5) <= 0.3
+    assert visible.all()

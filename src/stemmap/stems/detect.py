@@ -79,12 +79,16 @@ def breast_height_slice(hag: np.ndarray, cfg: StemsConfig) -> np.ndarray:
     return np.flatnonzero((hag >= cfg.slice_low_m) & (hag < cfg.slice_high_m))
 
 
-def slice_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Step 2: median nearest-neighbour distance of (a sample of) the slice points, m."""
+def slice_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0,
+                  knn_dist: np.ndarray | None = None) -> float:
+    """Step 2: median nearest-neighbour distance of (a sample of) the slice points, m.
+    ``knn_dist``: the points' k-nearest-neighbour distances (self first), when known."""
     n = len(xyz)
     if n < 2:
         return float("nan")
     idx = np.random.default_rng(seed).choice(n, sample, replace=False) if n > sample else slice(None)
+    if knn_dist is not None:
+        return float(np.median(knn_dist[idx, 1]))
     d, _ = cKDTree(xyz).query(xyz[idx], k=2)
     return float(np.median(d[:, 1]))
 
@@ -116,22 +120,47 @@ def auto_sizes(spacing: float, cfg: StemsConfig) -> tuple[float, float, int]:
     return voxel, dist, int(max(10, round(0.1 * expected)))
 
 
-def vertical_surface_mask(xyz: np.ndarray, k: int = 10, max_nz: float = 0.5) -> np.ndarray:
+def vertical_surface_mask(xyz: np.ndarray, k: int = 10, max_nz: float = 0.5,
+                          nb: np.ndarray | None = None) -> np.ndarray:
     """Step 3: points whose local surface (PCA of k neighbours) is near-vertical.
 
     The normal is the eigenvector of the smallest eigenvalue of the neighbourhood covariance;
     on a trunk it is horizontal (|n_z| small). Points with too few neighbours are kept (the
-    later circle checks judge them).
+    later circle checks judge them). ``nb``: the (n, k) neighbour indices, when known.
     """
     n = len(xyz)
     if n <= k:
         return np.ones(n, bool)
-    _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
-    p = xyz[nb] - xyz[nb].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", p, p) / k
-    _, vec = np.linalg.eigh(cov)
-    nz = np.abs(vec[:, 2, 0])
-    return nz <= max_nz
+    if nb is None:
+        _, nb = cKDTree(xyz).query(xyz, k=k, workers=-1)
+    return normal_z(xyz[nb]) <= max_nz
+
+
+def normal_z(q: np.ndarray) -> np.ndarray:
+    """Step 3: |n_z| of the normal (the smallest-eigenvalue eigenvector of the covariance) of
+    each neighbourhood ``q`` (n, k, 3), in closed form (the trigonometric eigenvalue of a
+    symmetric 3×3 matrix, the eigenvector as the longest cross product of two rows of
+    C − λI): twice as fast as ``np.linalg.eigh`` on the stack. Degenerate (isotropic)
+    neighbourhoods give 0 (kept)."""
+    p = q - q.mean(axis=1, keepdims=True)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    a00, a11, a22 = (x * x).sum(1), (y * y).sum(1), (z * z).sum(1)
+    a01, a02, a12 = (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)
+    m = (a00 + a11 + a22) / 3
+    b00, b11, b22 = a00 - m, a11 - m, a22 - m
+    s = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+        lam = m + 2 * s * np.cos(np.arccos(np.clip(det / (2 * s ** 3), -1, 1)) / 3 + 2 * np.pi / 3)
+        c00, c11, c22 = a00 - lam, a11 - lam, a22 - lam
+        cs = np.stack([np.stack([a01 * a12 - a02 * c11, a02 * a01 - c00 * a12, c00 * c11 - a01 * a01]),
+                       np.stack([a01 * c22 - a02 * a12, a02 * a02 - c00 * c22, c00 * a12 - a01 * a02]),
+                       np.stack([c11 * c22 - a12 * a12, a12 * a02 - a01 * c22, a01 * a12 - c11 * a02])])
+        nn = (cs ** 2).sum(1)  # squared lengths of the three cross products (rows 01, 02, 12)
+        best = np.argmax(nn, axis=0)
+        i = np.arange(len(q))
+        nz = np.abs(cs[best, 2, i]) / np.sqrt(nn[best, i])
+    return np.where(np.isfinite(nz), nz, 0.0)
 
 
 def euclidean_clusters(xyz: np.ndarray, distance: float) -> tuple[int, np.ndarray]:
@@ -159,7 +188,8 @@ def iter_ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float
     from a point's 40 nearest neighbours, so small stems beside big clutter are tried too.
     Yields up to ``top`` distinct best circles, best first, each refined by geometric least
     squares on its band (Gauss–Newton), with the band mask: (circle, mask). Lazy: a caller
-    that stops at the first good one refines no more (all random draws happen up front)."""
+    that stops at the first good one refines no more (all random draws happen up front,
+    see ``_ransac_draws``)."""
     n = len(xy)
     if n < 3:
         return
@@ -182,12 +212,14 @@ def iter_ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float
         return
     ux, uy, r = ux[ok], uy[ok], r[ok]
     score = np.empty(len(r))
-    for s0 in range(0, len(r), 64):  # chunks bound the memory
-        dist = np.hypot(xy[None, :, 0] - ux[s0:s0 + 64, None], xy[None, :, 1] - uy[s0:s0 + 64, None])
-        rr = r[s0:s0 + 64, None]
+    step = max(64, 2 ** 18 // n)  # chunks of hypotheses bound the memory (≈ 2 MB per array)
+    for s0 in range(0, len(r), step):
+        dx, dy = xy[None, :, 0] - ux[s0:s0 + step, None], xy[None, :, 1] - uy[s0:s0 + step, None]
+        dist = np.sqrt(dx * dx + dy * dy)
+        rr = r[s0:s0 + step, None]
         e = (dist - rr) / band
         inner = np.maximum(0.7 * rr - band, 0.5 * rr)
-        score[s0:s0 + 64] = np.clip(1 - e * e, 0, None).sum(1) - 2 * (dist < inner).sum(1)
+        score[s0:s0 + step] = np.clip(1 - e * e, 0, None).sum(1) - 2 * (dist < inner).sum(1)
     n_out = 0
     taken: list[tuple[float, float, float]] = []
     order = np.argsort(-score)
@@ -346,23 +378,50 @@ def _solve3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: flo
 
 
 def _sub_slice_circles(pts: np.ndarray, z_edges: np.ndarray, r_lo: float, r_hi: float,
-                       band: float, rng: np.random.Generator, start: Circle, k: float = 2.5) -> list:
+                       band: float, rng: np.random.Generator, start: Circle, k: float = 2.5,
+                       max_fail: int | None = None) -> list:
     """Circle per sub-slice of ``pts``: refined from the cluster's circle, or by opaque RANSAC
-    when that fails; None where it fails the shape checks."""
-    out = []
-    for z0, z1 in zip(z_edges[:-1], z_edges[1:]):
-        p = pts[(pts[:, 2] >= z0) & (pts[:, 2] < z1), :2]
-        if len(p) < 6:
-            out.append(None)
-            continue
-        c = refine_circle(p, (start.cx, start.cy, start.r), 2 * band, k)
-        if c is None or not r_lo <= c.r <= r_hi:
-            c0, _ = opaque_ransac(p, band, r_lo, r_hi, rng, iterations=100)
-            c = refine_circle(p, (c0.cx, c0.cy, c0.r), 2 * band, k) if c0 is not None else None
-        ok = (c is not None and r_lo <= c.r <= r_hi and c.n >= 5 and c.rmse <= MAX_REL_RMSE * c.r
-              and c.arc_deg >= 0.75 * MIN_ARC_DEG)
-        out.append(c if ok else None)
+    when that fails; None where it fails the shape checks.
+
+    Early rejection: after ``max_fail`` failures the stem is rejected anyway (all None): the
+    RANSAC of the sub-slices left is then not run, but its random draws are still taken, so
+    that every later fit sees the same random stream as without the shortcut."""
+    def shaped(c):
+        return (c is not None and r_lo <= c.r <= r_hi and c.n >= 5 and c.rmse <= MAX_REL_RMSE * c.r
+                and c.arc_deg >= 0.75 * MIN_ARC_DEG)
+
+    subs = [pts[(pts[:, 2] >= z0) & (pts[:, 2] < z1), :2] for z0, z1 in zip(z_edges[:-1], z_edges[1:])]
+    direct = [refine_circle(p, (start.cx, start.cy, start.r), 2 * band, k) if len(p) >= 6 else None
+              for p in subs]
+    # RANSAC where the refined circle is missing or out of range (not where it is merely rough)
+    retry = [len(p) >= 6 and (c is None or not r_lo <= c.r <= r_hi) for p, c in zip(subs, direct)]
+    out = [None if (r or c is None or not shaped(c)) else c for c, r in zip(direct, retry)]
+    fails = 0
+    for i, p in enumerate(subs):
+        stop = max_fail is not None and fails >= max_fail
+        if retry[i]:
+            if stop:
+                _ransac_draws(rng, len(p), 100)
+            else:
+                c0, _ = opaque_ransac(p, band, r_lo, r_hi, rng, iterations=100)
+                c = refine_circle(p, (c0.cx, c0.cy, c0.r), 2 * band, k) if c0 is not None else None
+                out[i] = c if shaped(c) else None
+        if out[i] is None:
+            fails += 1
+    if max_fail is not None and fails >= max_fail:
+        return [None] * len(subs)
     return out
+
+
+def _ransac_draws(rng: np.random.Generator, n: int, iterations: int) -> None:
+    """The random draws of ``iter_ransac_hypotheses`` on ``n`` points, without the fit."""
+    if n < 3:
+        return
+    k = min(40, n)
+    rng.integers(0, n, iterations)
+    rng.random(iterations)
+    rng.integers(1, k, (iterations, 2))
+    rng.integers(0, n, (iterations, 2))
 
 
 def stem_circles(pts: np.ndarray, hag: np.ndarray, cfg: StemsConfig, spacing: float,
@@ -412,9 +471,11 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
     e = np.abs(residuals(h_pts[idx, :2], c0.cx, c0.cy, c0.r))
     near = idx[e <= 2 * band + lean_slack]
     sub_lo, sub_hi = max(r_lo, 0.7 * c0.r), min(r_hi, 1.3 * c0.r + 0.01)
-    subs = _sub_slice_circles(h_pts[near], edges, sub_lo, sub_hi, band, rng, c0)
+    need = max(2, SUB_SLICES - 1)
+    subs = _sub_slice_circles(h_pts[near], edges, sub_lo, sub_hi, band, rng, c0,
+                              max_fail=SUB_SLICES - need + 1)
     good = [c for c in subs if c is not None]
-    if len(good) < max(2, SUB_SLICES - 1):
+    if len(good) < need:
         return None
     radii = np.array([c.r for c in good])
     if radii.max() - radii.min() > 0.35 * median(radii) + 0.01:  # partial arcs: loose radii
@@ -491,9 +552,10 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, rng: np.rand
     spacing = slice_spacing(pts)
     voxel, dist, min_points = auto_sizes(spacing, cfg)
     vox, _ = voxel_downsample(pts, voxel)
-    spacing_v = slice_spacing(vox)
+    knn = cKDTree(vox).query(vox, k=10, workers=-1) if len(vox) > 10 else None
+    spacing_v = slice_spacing(vox, knn_dist=None if knn is None else knn[0])
     everything = (vox, cKDTree(vox[:, :2]))
-    vert = vertical_surface_mask(vox)
+    vert = vertical_surface_mask(vox, nb=None if knn is None else knn[1])
     vox = vox[vert]
     n_cl, labels = euclidean_clusters(vox, dist)
     sizes = np.bincount(labels, minlength=n_cl) if n_cl else np.zeros(0, int)

@@ -12,7 +12,9 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
    rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming).
 4. ``assign_crowns`` — every point above breast height goes to the nearest stem axis within
    a reach that grows with height; a canopy-height raster with isolated spikes removed gives
-   each tree's height and whether its top was seen.
+   each tree's height and whether its top was seen; cells whose canopy climbs to a top nearer
+   another stem (a neighbour's crown over the axis) and canopy above a vertical gap are not
+   the tree's.
 5. ``crown_base`` — scanning upward, the lowest height where the points beyond
    r + ``crown_gap_m`` from the axis persistently make up ``crown_fraction`` of the slice.
 6. ``stem_volume`` — Smalian sections through the measured diameters, extrapolated to the
@@ -48,6 +50,9 @@ DBH_OFFSETS_M = np.array([-0.2, 0.0, 0.2, 0.4, 0.6])  # slabs for the DBH line, 
 CROWN_NEAR_M = 1.0  # crown base: the tree's own branches within this of the bark, m (farther
 # away a neighbour's crown may reach in)
 TOP_REACH_M = 1.5  # the highest point of a tree lies within this of its axis, m
+BASIN_SMOOTH = 3  # canopy tops: the raster is smoothed over this many cells
+OWN_TOP_FRACTION = 0.5  # a tree's own canopy top is at least this fraction of its column's top
+TOP_GAP_M = 0.5  # an empty height band of this above a tree's canopy ends the tree, m
 CROWN_SECTORS = 8  # crown base: branches must show in at least half of these azimuth sectors
 
 
@@ -445,6 +450,66 @@ def crown_reach(h: np.ndarray) -> np.ndarray:
     return 1.0 + h / 3.0
 
 
+def canopy_basins(grid: np.ndarray, size: int = BASIN_SMOOTH) -> np.ndarray:
+    """Step 4a: the canopy top (local maximum) that each cell of the canopy raster climbs
+    to by steepest ascent over its 8 neighbours, on the raster smoothed over ``size`` cells
+    (a median: the roughness of one crown's surface makes no tops, a crown's edge
+    does not bleed into the one below it); flat indices, -1 for empty cells."""
+    fin = np.isfinite(grid)
+    low = float(grid[fin].min(initial=0.0)) - 1.0  # empty cells: below every return
+    g = np.where(fin, ndimage.median_filter(np.where(fin, grid, low), size, mode="nearest"), -np.inf)
+    nx, ny = g.shape
+    pad = np.pad(g, 1, constant_values=-np.inf)
+    best = np.arange(nx * ny).reshape(nx, ny)
+    bestv = g.copy()
+    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            v = pad[1 + di:1 + di + nx, 1 + dj:1 + dj + ny]
+            up = v > bestv
+            bestv = np.where(up, v, bestv)
+            best = np.where(up, (ii + di) * ny + (jj + dj), best)
+    ptr = best.ravel()
+    for _ in range(64):  # pointer jumping: log2 of the longest climb
+        nxt = ptr[ptr]
+        if np.array_equal(nxt, ptr):
+            break
+        ptr = nxt
+    return np.where(fin.ravel(), ptr, -1)
+
+
+def _continuous_top(qz: np.ndarray, key: np.ndarray, cells: np.ndarray, cell_tree: np.ndarray,
+                    z0: np.ndarray, ztop: np.ndarray, n_cells: int, cfg: Config,
+                    gap_m: float = TOP_GAP_M) -> np.ndarray:
+    """Step 4b: each tree's top lowered to the top of the canopy that runs up continuously
+    from its stem: scanning its raster cells' returns upward from breast height, the first
+    empty height band of ``gap_m`` ends the tree (a neighbour's crown above it is not its top)."""
+    owner = np.full(n_cells, -1)
+    owner[cells] = cell_tree
+    pt = owner[key]
+    sel = pt >= 0
+    t, z = pt[sel], qz[sel]
+    step = cfg.measure.track_step_m
+    b = np.floor((z - z0[t] - cfg.measure.breast_height_m) / step).astype(np.int64)
+    keep = b >= 0
+    t, b = t[keep], b[keep]
+    out = ztop.copy()
+    if not len(t):
+        return out
+    nb = int(b.max()) + 1
+    occ = np.zeros((len(ztop), nb), bool)
+    occ[t, b] = True
+    need = max(1, int(np.ceil(gap_m / step)))
+    for i in np.flatnonzero(occ.any(axis=1)):
+        filled = np.flatnonzero(occ[i])
+        gaps = np.flatnonzero(np.diff(filled) > need)
+        if len(gaps):
+            last = filled[gaps[0]]  # the highest band of the lower, continuous part
+            cap = z0[i] + cfg.measure.breast_height_m + (last + 1) * step
+            out[i] = min(out[i], float(z[keep][(t == i) & (b <= last)].max(initial=-np.inf)), cap)
+    return out
+
+
 def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
                   cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """Step 4: tree heights and top visibility from a canopy-height raster.
@@ -494,8 +559,23 @@ def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii:
     hc = zc - z0[tree]
     # the top of a tree is near its (extrapolated) axis; farther cells may be a neighbour's
     ok = dist <= np.minimum(crown_reach(hc), TOP_REACH_M)
+    # a cell whose canopy climbs to a top nearer another stem is that neighbour's crown
+    # reaching over the axis (kept for a tree with no cell of its own)
+    peak = canopy_basins(grid)
+    where = np.full(nx * ny, -1)
+    where[occ] = np.arange(len(occ))
+    own = tree[where[peak[occ]]] == tree
+    mine = ok & own
+    h_all = np.full(T, -np.inf)
+    np.maximum.at(h_all, tree[ok], hc[ok])
+    h_own = np.full(T, -np.inf)
+    np.maximum.at(h_own, tree[mine], hc[mine])
+    alone = h_own < OWN_TOP_FRACTION * h_all  # none, or a shrub's or a stub's at the foot
+    reach = ok  # the column whose continuity bounds the top
+    ok = (mine & ~alone[tree]) | (ok & alone[tree])
     ztop = np.full(T, -np.inf)
     np.maximum.at(ztop, tree[ok], zc[ok])
+    ztop = _continuous_top(qz, key, occ[reach], tree[reach], z0, ztop, nx * ny, cfg)
     found = np.isfinite(ztop)
     heights[found] = ztop[found] - z0[found]
     # returns of the tree within 1 m of its top: several make the top "visible"
