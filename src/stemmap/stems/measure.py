@@ -239,15 +239,8 @@ def fit_axis(slices: list[StemSlice], z0: float, h_range: tuple[float, float] | 
 def perpendicular_slab(p: np.ndarray, axis: StemAxis, h: float, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points within ``half`` of the plane normal to the axis at height h, in that plane's 2D
     coordinates; returns (uv, centre3d, basis (2, 3))."""
-    u = axis.direction
-    c3 = np.array([*axis.xy(h), axis.z0 + h])
-    e1 = np.cross([0.0, 1.0, 0.0], u)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
-    d = p - c3
-    t = d @ u
-    sel = np.abs(t) <= half
-    return np.column_stack([d[sel] @ e1, d[sel] @ e2]), c3, np.stack([e1, e2])
+    s, uv, c3, basis = axis_frame(p, axis, h)
+    return uv[np.abs(s) <= half], c3, basis
 
 
 def robust_start(xy: np.ndarray, k: float, min_sigma: float = 0.003) -> Circle:
