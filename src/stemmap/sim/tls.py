@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import StemmapError
 from .raycast import NONE, SOLID, Hits, Scene, cast
 
 #: reflectance by kind (none, ground, stem, branch, foliage, shrub, sapling, sapling foliage, dead wood)
@@ -52,11 +53,11 @@ class TLSSensor:
 
     def __post_init__(self):
         if not 0.05 <= self.angular_step_deg <= 5:
-            raise ValueError("angular_step_deg must be within 0.05–5 degrees")
+            raise StemmapError("angular_step_deg must be within 0.05–5 degrees")
         if self.max_range_m <= self.min_range_m:
-            raise ValueError("max_range_m must exceed min_range_m")
+            raise StemmapError("max_range_m must exceed min_range_m")
         if self.noise_m < 0 or self.divergence_mrad < 0:
-            raise ValueError("noise_m and divergence_mrad must be >= 0")
+            raise StemmapError("noise_m and divergence_mrad must be >= 0")
 
 
 @dataclass
