@@ -186,13 +186,15 @@ def test_deterministic_from_seed(tmp_path):
     kw = dict(plot=None, n_stations=2, angular_step_deg=1.0, surround=False)
     a = simulate("tls-flat", tmp_path / "a", seed=7, **kw)
     b = simulate("tls-flat", tmp_path / "b", seed=7, **kw)
-    c = simulate("tls-flat", tmp_path / "c", seed=8, **kw)
+    simulate("tls-flat", tmp_path / "c", seed=8, **kw)
     assert a["plot"] == b["plot"]
     for k in (1, 2):
         ca = read_cloud(tmp_path / "a" / f"station_{k:02d}.laz")
         cb = read_cloud(tmp_path / "b" / f"station_{k:02d}.laz")
         assert np.array_equal(ca.absolute, cb.absolute)
         assert np.array_equal(ca.attrs["intensity"], cb.attrs["intensity"])
+        cc = read_cloud(tmp_path / "c" / f"station_{k:02d}.laz")
+        assert len(cc) != len(ca) or not np.array_equal(cc.absolute, ca.absolute)  # another seed, another scan
     for name in ("truth_trees.csv", "truth_stations.csv", "truth_saplings.csv"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
     assert (tmp_path / "a" / "truth_stations.csv").read_text() != (tmp_path / "c" / "truth_stations.csv").read_text()

@@ -12,7 +12,7 @@ import pytest
 from stemmap.config import Config
 from stemmap.errors import NoTreesError
 from stemmap.stems import detect_stems, measure_stems
-from stemmap.stems.detect import auto_sizes, detect_stems_with_stats
+from stemmap.stems.detect import auto_sizes
 from stemmap.stems.measure import stem_volume, StemSlice
 from stemmap.terrain import fit_ground
 
@@ -350,7 +350,8 @@ def test_stem_hidden_at_breast_height_found_above():
 def test_fast_fit_helpers_match_their_references():
     """The speed-ups of the small fits give the numbers of the plain numpy versions."""
     from stemmap.geometry.circle import arc_coverage_deg
-    from stemmap.stems.detect import _arc_deg, _solve3, iter_ransac_hypotheses, ransac_hypotheses
+    from stemmap.geometry.circle import offsets_arc_deg
+    from stemmap.stems.detect import _solve3, iter_ransac_hypotheses, ransac_hypotheses
     from stemmap.stems.measure import ColumnIndex, robust_start
 
     rng = np.random.default_rng(3)
@@ -362,7 +363,9 @@ def test_fast_fit_helpers_match_their_references():
     # arc coverage by bincount == by np.unique
     phi = rng.uniform(0.3, 2.4, 200)
     d = np.column_stack([np.cos(phi), np.sin(phi)]) * 0.2
-    assert _arc_deg(d[:, 0], d[:, 1]) == arc_coverage_deg(d + [1.0, 2.0], 1.0, 2.0)
+    occupied = np.unique(((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * 36).astype(int) % 36)
+    assert offsets_arc_deg(d[:, 0], d[:, 1]) == 360.0 * len(occupied) / 36  # reference: np.unique
+    assert offsets_arc_deg(d[:, 0], d[:, 1]) == arc_coverage_deg(d + [1.0, 2.0], 1.0, 2.0)
     # the lazy hypotheses are the listed ones
     ang = rng.uniform(0, 2 * np.pi, 300)
     xy = np.column_stack([0.15 * np.cos(ang), 0.15 * np.sin(ang)]) + rng.normal(0, 0.002, (300, 2))

@@ -20,7 +20,7 @@ from .inventory import Tree, diameter_classes, plot_figures, write_trees_csv
 from .io import read_cloud, write_cloud
 from .io.atomic import OutputDir, write_text
 from .progress import Steps
-from .terrain import GroundModel, fit_ground
+from .terrain import fit_ground
 
 # classes written to cloud.laz (ASPRS: 2 ground, 3/4/5 low/medium/high vegetation; 64 = stem,
 # from the user-definable range of LAS 1.4)
@@ -95,15 +95,15 @@ def stand_area_m2(trees: list[Tree]) -> float:
     return area + perimeter * b + np.pi * b * b
 
 
-def classify_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], labels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Classification (ground 2, vegetation 3/4/5, stem 64) and tree_id (0 = none) per point."""
-    cls = np.full(len(xyz), CLASS_HIGH, np.uint8)
+def classify_points(hag: np.ndarray, tree_id: np.ndarray) -> np.ndarray:
+    """Classification per point: ground 2, vegetation 3/4/5 by height, 64 for stem points
+    (those with a tree_id above the ground)."""
+    cls = np.full(len(hag), CLASS_HIGH, np.uint8)
     cls[hag < 2.0] = CLASS_MEDIUM
     cls[hag < 0.5] = CLASS_LOW
     cls[np.abs(hag) <= 0.1] = CLASS_GROUND
-    tree_id = np.zeros(len(xyz), np.uint32) if labels is None else labels.astype(np.uint32)
     cls[(tree_id > 0) & (hag > 0.1)] = CLASS_STEM
-    return cls, tree_id
+    return cls
 
 
 def run_info(paths, cfg: Config, steps: Steps, t0: float) -> dict:
@@ -166,8 +166,8 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                     rows = reg.rows()
                     reg.write_csv(outdir.path("stations.csv"))
                     summary["stations"] = rows
-                labels = label_points(xyz, hag, trees)
-                cls, tid = classify_points(xyz, hag, trees, labels)
+                tid = label_points(xyz, hag, trees).astype(np.uint32)
+                cls = classify_points(hag, tid)
                 out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid,
                                   **({"intensity": cloud.attrs["intensity"]} if "intensity" in cloud.attrs else {})},
                                   cloud.crs)

@@ -28,11 +28,16 @@ def residuals(xy: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
 
 def arc_coverage_deg(xy: np.ndarray, cx: float, cy: float, bins: int = 36) -> float:
     """Angular coverage of the points around the centre, in 10° bins."""
-    if len(xy) == 0:
+    return offsets_arc_deg(xy[:, 0] - cx, xy[:, 1] - cy, bins)
+
+
+def offsets_arc_deg(dx: np.ndarray, dy: np.ndarray, bins: int = 36) -> float:
+    """Angular coverage of offsets (dx, dy) from a centre: occupied 10° bins, counted with
+    ``np.bincount`` (cheaper than ``np.unique`` on the thousands of small fits)."""
+    if len(dx) == 0:
         return 0.0
-    ang = np.arctan2(xy[:, 1] - cy, xy[:, 0] - cx)
-    occ = np.unique(((ang + np.pi) / (2 * np.pi) * bins).astype(int) % bins)
-    return 360.0 * len(occ) / bins
+    b = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    return 360.0 * np.count_nonzero(np.bincount(b, minlength=bins)) / bins
 
 
 def fit_algebraic(xy: np.ndarray) -> Circle:

@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 
 from ..config import StemsConfig
 from ..errors import NoTreesError
-from ..geometry.circle import Circle, arc_coverage_deg, residuals
+from ..geometry.circle import Circle, offsets_arc_deg, residuals
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
@@ -345,16 +345,7 @@ def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float
     e = da[inl] - r
     arc = full | inl
     return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(n_in),
-                  _arc_deg(dxa[arc], dya[arc]))
-
-
-def _arc_deg(dx: np.ndarray, dy: np.ndarray, bins: int = 36) -> float:
-    """``arc_coverage_deg`` of the offsets (dx, dy) from the centre (occupied 10° bins by
-    ``np.bincount``: faster than ``np.unique`` on the small arrays of the fits)."""
-    if len(dx) == 0:
-        return 0.0
-    b = ((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
-    return 360.0 * np.count_nonzero(np.bincount(b, minlength=bins)) / bins
+                  offsets_arc_deg(dxa[arc], dya[arc]))
 
 
 def _solve3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: float,
