@@ -13,7 +13,8 @@ from stemmap.config import Config
 from stemmap.errors import NoTreesError
 from stemmap.stems import detect_stems, measure_stems
 from stemmap.stems.detect import auto_sizes
-from stemmap.stems.measure import stem_volume, StemSlice
+from stemmap.stems.axis import StemSlice
+from stemmap.stems.measure import stem_volume
 from stemmap.terrain import fit_ground
 
 from conftest import REAL_LAZ
@@ -391,7 +392,8 @@ def test_fast_fit_helpers_match_their_references():
 def test_neighbour_crown_over_the_axis_is_not_the_height():
     """A short tree (top 10 m) whose tall neighbour's crown (top 18.5 m, 3.5 m away) reaches
     over its axis and down into its crown: the height is its own top, the neighbour's its own."""
-    from stemmap.stems.measure import StemAxis, assign_crowns
+    from stemmap.stems.axis import StemAxis
+    from stemmap.stems.crown import assign_crowns
     rng = np.random.default_rng(3)
     # A: a stem to 10 m with a dome crown of radius 1.5 m from 8.5 m
     v = rng.uniform(-1, 1, (40000, 3))

@@ -5,17 +5,17 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
 1. ``track_stem`` — thin horizontal slices every ``track_step_m`` up and down from the
    detection circle; in each a RANSAC circle near the predicted centre, refined by the robust
    fit, accepted when its radius, centre, arc and residual are consistent with the stem.
-2. ``fit_axis`` — a robust 3D line through the slice centres (the lean).
+2. ``fit_axis`` (:mod:`.axis`) — a robust 3D line through the slice centres (the lean).
 3. ``measure_dbh`` — the slab of half-thickness ``dbh_slice_m`` PERPENDICULAR to the axis at
    ``breast_height_m``, projected onto the plane normal to the axis; RANSAC (which drops
    branches and shrubs), then the robust circle fit (algebraic start, geometric least squares,
    rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming).
-4. ``assign_crowns`` — every point above breast height goes to the nearest stem axis within
+4. ``assign_crowns`` (:mod:`.crown`) — every point above breast height goes to the nearest stem axis within
    a reach that grows with height; a canopy-height raster with isolated spikes removed gives
    each tree's height and whether its top was seen; cells whose canopy climbs to a top nearer
    another stem (a neighbour's crown over the axis) and canopy above a vertical gap are not
    the tree's.
-5. ``crown_base`` — scanning upward, the lowest height where the points beyond
+5. ``crown_base`` (:mod:`.crown`) — scanning upward, the lowest height where the points beyond
    r + ``crown_gap_m`` from the axis persistently make up ``crown_fraction`` of the slice.
 6. ``stem_volume`` — Smalian sections through the measured diameters, extrapolated to the
    top with a fitted taper exponent.
@@ -29,67 +29,24 @@ from statistics import median
 from typing import Callable
 
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, arc_coverage_deg, fit_algebraic
 from ..inventory import Tree
+from .axis import StemAxis, StemSlice, axis_frame, fit_axis
+from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
 from .detect import StemCandidate, fast_median, opaque_ransac, refine_circle, trim_arc_edges
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
 MIN_ARC_DEG = 60.0
-MISSES_TO_STOP = 3
+MISSES_TO_STOP = 3  # consecutive failed slices that end the tracking
 MIN_TRACK_M = 1.0  # a trunk is followed over at least this height; a shrub's arc is not, m
-ROUGH_FACTOR = 3.0  # a DBH fit residual beyond this × the plot's median residual is spoilt  # consecutive failed slices that end the tracking
+ROUGH_FACTOR = 3.0  # a DBH fit residual beyond this × the plot's median residual is spoilt
 COLUMN_REACH_M = 1.0  # points within r + this of the stem centre are the stem's column
 DBH_K_OUT = 2.0  # DBH fit: outward residuals beyond this many σ are rejected (mixed pixels)
 EDGE_TRIM = 0.1  # the final DBH fits leave out the outer 10 % of each visible arc (tangent edges)
 DBH_OFFSETS_M = np.array([-0.2, 0.0, 0.2, 0.4, 0.6])  # slabs for the DBH line, m from breast height
-CROWN_NEAR_M = 1.0  # crown base: the tree's own branches within this of the bark, m (farther
-# away a neighbour's crown may reach in)
-TOP_REACH_M = 1.5  # the highest point of a tree lies within this of its axis, m
-BASIN_SMOOTH = 3  # canopy tops: the raster is smoothed over this many cells
-OWN_TOP_FRACTION = 0.5  # a tree's own canopy top is at least this fraction of its column's top
-TOP_GAP_M = 0.5  # an empty height band of this above a tree's canopy ends the tree, m
-CROWN_SECTORS = 8  # crown base: branches must show in at least half of these azimuth sectors
-
-
-@dataclass
-class StemSlice:
-    """A circle fitted in a thin horizontal slice; h above the local ground, x, y centre."""
-    h: float
-    x: float
-    y: float
-    r: float
-    rmse: float
-    arc_deg: float
-    n: int
-
-
-@dataclass
-class StemAxis:
-    """x(h) = x0 + bx·h, y(h) = y0 + by·h (h above the local ground z0); frozen above h_top."""
-    x0: float
-    y0: float
-    bx: float
-    by: float
-    z0: float
-    h_top: float
-
-    def xy(self, h) -> np.ndarray:
-        h = np.minimum(np.asarray(h, float), self.h_top)
-        return np.stack([self.x0 + self.bx * h, self.y0 + self.by * h], axis=-1)
-
-    @property
-    def direction(self) -> np.ndarray:
-        u = np.array([self.bx, self.by, 1.0])
-        return u / np.linalg.norm(u)
-
-    @property
-    def lean_deg(self) -> float:
-        return float(np.degrees(np.arctan(np.hypot(self.bx, self.by))))
 
 
 @dataclass
@@ -211,31 +168,6 @@ def track_stem(p: np.ndarray, h: np.ndarray, cand: StemCandidate, cfg: Config, b
     return sorted(out, key=lambda s: s.h)
 
 
-def fit_axis(slices: list[StemSlice], z0: float, h_range: tuple[float, float] | None = None) -> StemAxis:
-    """Step 2: robust straight line x(h), y(h) through the slice centres (3·MAD rejection)."""
-    s = [q for q in slices if h_range is None or h_range[0] <= q.h <= h_range[1]]
-    if len(s) < 3:
-        s = slices
-    H = np.array([q.h for q in s])
-    X = np.array([q.x for q in s])
-    Y = np.array([q.y for q in s])
-    h_top = max(q.h for q in slices)
-    if len(s) < 3 or np.ptp(H) < 0.5:
-        return StemAxis(float(np.median(X)), float(np.median(Y)), 0.0, 0.0, z0, h_top)
-    keep = np.ones(len(H), bool)
-    for _ in range(3):
-        A = np.column_stack([np.ones(keep.sum()), H[keep]])
-        (x0, bx), *_ = np.linalg.lstsq(A, X[keep], rcond=None)
-        (y0, by), *_ = np.linalg.lstsq(A, Y[keep], rcond=None)
-        e = np.hypot(X - x0 - bx * H, Y - y0 - by * H)
-        tol = max(3 * 1.4826 * np.median(e[keep]), 0.01)
-        new = e <= tol
-        if new.sum() < 3 or np.array_equal(new, keep):
-            break
-        keep = new
-    return StemAxis(float(x0), float(y0), float(bx), float(by), z0, h_top)
-
-
 def perpendicular_slab(p: np.ndarray, axis: StemAxis, h: float, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points within ``half`` of the plane normal to the axis at height h, in that plane's 2D
     coordinates; returns (uv, centre3d, basis (2, 3))."""
@@ -322,18 +254,6 @@ def dbh_along_stem(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, b
     return Circle(ref.cx, ref.cy, r_bh, ref.rmse, ref.n, ref.arc_deg), agreement
 
 
-def axis_frame(p: np.ndarray, axis: StemAxis, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Points in the frame of the axis at height h: (s along the axis, uv in the normal
-    plane, centre3d, basis (2, 3))."""
-    u = axis.direction
-    c3 = np.array([*axis.xy(h), axis.z0 + h])
-    e1 = np.cross([0.0, 1.0, 0.0], u)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
-    d = p - c3
-    return d @ u, np.column_stack([d @ e1, d @ e2]), c3, np.stack([e1, e2])
-
-
 def fit_tapered_section(p: np.ndarray, axis: StemAxis, start: Circle, hb: float, band: float,
                         k: float, k_out: float, span: tuple[float, float] = (-0.4, 0.8),
                         iterations: int = 12) -> tuple[Circle, float] | None:
@@ -410,233 +330,6 @@ def dbh_tapered(p: np.ndarray, axis: StemAxis, c: Circle, slices: list[StemSlice
     u = ax.direction
     centre = centre + u * ((c3[2] - centre[2]) / u[2])
     return Circle(float(centre[0]), float(centre[1]), t.r, t.rmse, t.n, t.arc_deg)
-
-
-def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
-                   k: int = 4, cand: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest stem axis of each point (x, y, h) and the horizontal distance beyond the stem
-    surface; k nearest breast-height positions are the candidates (``cand``, (N, k): given
-    when already known, see ``axis_candidates``)."""
-    if cand is None:
-        cand = axis_candidates(xyz_h[:, :2], axes, k)
-    par = np.array([[a.x0, a.y0, a.bx, a.by, a.h_top] for a in axes])
-    hh = np.minimum(xyz_h[:, 2:3], par[cand, 4])
-    dx = xyz_h[:, 0:1] - par[cand, 0] - par[cand, 2] * hh
-    dy = xyz_h[:, 1:2] - par[cand, 1] - par[cand, 3] * hh
-    d = np.hypot(dx, dy) - radii[cand]
-    j = d.argmin(axis=1)
-    rows = np.arange(len(xyz_h))
-    return cand[rows, j], d[rows, j]
-
-
-def axis_candidates(xy: np.ndarray, axes: list[StemAxis], k: int = 4) -> np.ndarray:
-    """The k stems whose breast-height positions are nearest to each point, (N, k)."""
-    k = min(k, len(axes))
-    base = np.array([a.xy(1.3) for a in axes])
-    _, cand = cKDTree(base).query(xy, k=k, workers=-1)  # millions of points
-    return cand.reshape(len(xy), k)
-
-
-def crown_reach(h: np.ndarray) -> np.ndarray:
-    """Largest horizontal distance of a crown point from its stem at height h: 1 m plus a
-    third of the height (crowns widen downward from the top; m)."""
-    return 1.0 + h / 3.0
-
-
-def canopy_basins(grid: np.ndarray, size: int = BASIN_SMOOTH) -> np.ndarray:
-    """Step 4a: the canopy top (local maximum) that each cell of the canopy raster climbs
-    to by steepest ascent over its 8 neighbours, on the raster smoothed over ``size`` cells
-    (a median: the roughness of one crown's surface makes no tops, a crown's edge
-    does not bleed into the one below it); flat indices, -1 for empty cells."""
-    fin = np.isfinite(grid)
-    low = float(grid[fin].min(initial=0.0)) - 1.0  # empty cells: below every return
-    g = np.where(fin, ndimage.median_filter(np.where(fin, grid, low), size, mode="nearest"), -np.inf)
-    nx, ny = g.shape
-    pad = np.pad(g, 1, constant_values=-np.inf)
-    best = np.arange(nx * ny).reshape(nx, ny)
-    bestv = g.copy()
-    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            v = pad[1 + di:1 + di + nx, 1 + dj:1 + dj + ny]
-            up = v > bestv
-            bestv = np.where(up, v, bestv)
-            best = np.where(up, (ii + di) * ny + (jj + dj), best)
-    ptr = best.ravel()
-    for _ in range(64):  # pointer jumping: log2 of the longest climb
-        nxt = ptr[ptr]
-        if np.array_equal(nxt, ptr):
-            break
-        ptr = nxt
-    return np.where(fin.ravel(), ptr, -1)
-
-
-def _continuous_top(qz: np.ndarray, key: np.ndarray, cells: np.ndarray, cell_tree: np.ndarray,
-                    z0: np.ndarray, ztop: np.ndarray, n_cells: int, cfg: Config,
-                    gap_m: float = TOP_GAP_M) -> np.ndarray:
-    """Step 4b: each tree's top lowered to the top of the canopy that runs up continuously
-    from its stem: scanning its raster cells' returns upward from breast height, the first
-    empty height band of ``gap_m`` ends the tree (a neighbour's crown above it is not its top)."""
-    owner = np.full(n_cells, -1)
-    owner[cells] = cell_tree
-    pt = owner[key]
-    sel = pt >= 0
-    t, z = pt[sel], qz[sel]
-    step = cfg.measure.track_step_m
-    b = np.floor((z - z0[t] - cfg.measure.breast_height_m) / step).astype(np.int64)
-    keep = b >= 0
-    t, b = t[keep], b[keep]
-    out = ztop.copy()
-    if not len(t):
-        return out
-    nb = int(b.max()) + 1
-    occ = np.zeros((len(ztop), nb), bool)
-    occ[t, b] = True
-    need = max(1, int(np.ceil(gap_m / step)))
-    for i in np.flatnonzero(occ.any(axis=1)):
-        filled = np.flatnonzero(occ[i])
-        gaps = np.flatnonzero(np.diff(filled) > need)
-        if len(gaps):
-            last = filled[gaps[0]]  # the highest band of the lower, continuous part
-            cap = z0[i] + cfg.measure.breast_height_m + (last + 1) * step
-            out[i] = min(out[i], float(z[keep][(t == i) & (b <= last)].max(initial=-np.inf)), cap)
-    return out
-
-
-def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
-                  cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """Step 4: tree heights and top visibility from a canopy-height raster.
-
-    The highest point of every raster cell (spikes — a lone return far above all neighbours —
-    removed) goes to the nearest stem axis; a tree's height is its highest cell within
-    ``TOP_REACH_M`` of the axis, above the local ground at the stem; its top is visible when
-    at least three of its returns lie within 1 m of that top."""
-    T = len(axes)
-    heights = np.full(T, np.nan)
-    visible = np.zeros(T, bool)
-    up = hag > cfg.measure.breast_height_m
-    if not up.any():
-        return heights, visible
-    # 1D coordinate arrays: the column-wise ops on millions of points run contiguous
-    qx, qy, qz = xyz[up, 0], xyz[up, 1], xyz[up, 2]
-    hq = hag[up]
-    lo = np.array([qx.min(), qy.min()])
-    ext = np.array([qx.max(), qy.max()]) - lo
-    cell = max(0.2, float(ext.max()) / 3000.0)
-    i_ = ((qx - lo[0]) / cell).astype(np.int64)  # ≥ 0: floor
-    j_ = ((qy - lo[1]) / cell).astype(np.int64)
-    nx, ny = int(i_.max()) + 1, int(j_.max()) + 1
-    key = i_ * ny + j_
-    top = np.full(nx * ny, -np.inf)
-    np.maximum.at(top, key, qz)
-    top_h = np.full(nx * ny, -np.inf)
-    np.maximum.at(top_h, key, hq)
-    near_top = qz >= top[key] - 1.0
-    cnt = np.bincount(key[near_top], minlength=nx * ny)
-    # spike removal: a cell with ≤ 1 return near its top and > 1 m above every neighbour
-    grid = top.reshape(nx, ny)
-    fp = np.ones((3, 3), bool)
-    fp[1, 1] = False
-    neigh = ndimage.maximum_filter(np.where(np.isfinite(grid), grid, -1e9), footprint=fp, mode="constant", cval=-1e9)
-    spike = (cnt.reshape(nx, ny) <= 1) & (grid > neigh + 1.0)
-    grid = np.where(spike, -np.inf, grid)
-    occ = np.flatnonzero(np.isfinite(grid.ravel()))
-    if not len(occ):
-        return heights, visible
-    ci, cj = np.divmod(occ, ny)
-    cxy = lo + (np.column_stack([ci, cj]) + 0.5) * cell
-    z0 = np.array([a.z0 for a in axes])
-    # height of each cell's top: above the ground of the candidate tree (refined below)
-    zc = grid.ravel()[occ]
-    tree, dist = _axis_distance(np.column_stack([cxy, top_h[occ]]), axes, radii)
-    hc = zc - z0[tree]
-    # the top of a tree is near its (extrapolated) axis; farther cells may be a neighbour's
-    ok = dist <= np.minimum(crown_reach(hc), TOP_REACH_M)
-    # a cell whose canopy climbs to a top nearer another stem is that neighbour's crown
-    # reaching over the axis (kept for a tree with no cell of its own)
-    peak = canopy_basins(grid)
-    where = np.full(nx * ny, -1)
-    where[occ] = np.arange(len(occ))
-    own = tree[where[peak[occ]]] == tree
-    mine = ok & own
-    h_all = np.full(T, -np.inf)
-    np.maximum.at(h_all, tree[ok], hc[ok])
-    h_own = np.full(T, -np.inf)
-    np.maximum.at(h_own, tree[mine], hc[mine])
-    alone = h_own < OWN_TOP_FRACTION * h_all  # none, or a shrub's or a stub's at the foot
-    reach = ok  # the column whose continuity bounds the top
-    ok = (mine & ~alone[tree]) | (ok & alone[tree])
-    ztop = np.full(T, -np.inf)
-    np.maximum.at(ztop, tree[ok], zc[ok])
-    ztop = _continuous_top(qz, key, occ[reach], tree[reach], z0, ztop, nx * ny, cfg)
-    found = np.isfinite(ztop)
-    heights[found] = ztop[found] - z0[found]
-    # returns of the tree within 1 m of its top: several make the top "visible"
-    cell_tree = np.full(nx * ny, -1)
-    cell_tree[occ[ok]] = tree[ok]
-    pt = cell_tree[key]
-    hit = (pt >= 0) & (qz >= ztop[np.maximum(pt, 0)] - 1.0)
-    visible = np.bincount(pt[hit], minlength=T) >= 3
-    return heights, visible
-
-
-def branch_fraction(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
-                    top: float, cfg: Config, voxel: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Step 5a: per slice of ``track_step_m`` from the bottom of the detection slice to ``top``,
-    the fraction of the occupied voxels (one point per ``voxel``, so that it measures occupied
-    space, not point density) that lie farther than r(h) + ``crown_gap_m`` from the axis,
-    within ``CROWN_NEAR_M`` of the bark. Returns (slice bottoms, fractions; NaN where < 5 voxels)."""
-    m = cfg.measure
-    step = m.track_step_m
-    edges = np.arange(cfg.stems.slice_low_m, top + step, step)
-    if len(edges) < 2 or not len(p):
-        return edges[:-1], np.full(max(len(edges) - 1, 0), np.nan)
-    ijk = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
-    span = ijk.max(axis=0) + 1
-    _, first = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_index=True)
-    hp, pp = h[first], p[first]
-    Hs = np.array([s.h for s in slices])
-    Rs = np.array([s.r for s in slices])
-    rel = pp[:, :2] - axis.xy(hp)
-    d = np.hypot(rel[:, 0], rel[:, 1]) - np.interp(hp, Hs, Rs)
-    inside = d <= CROWN_NEAR_M
-    nb = len(edges) - 1
-    b = np.digitize(hp[inside], edges) - 1
-    valid = (b >= 0) & (b < nb)
-    far = valid & (d[inside] > m.crown_gap_m)
-    total = np.bincount(b[valid], minlength=nb).astype(float)
-    out = np.bincount(b[far], minlength=nb)
-    # azimuth sectors holding branch voxels: the own crown surrounds the stem, a neighbour's
-    # crown reaching in comes from one side
-    ang = np.arctan2(rel[inside, 1], rel[inside, 0])
-    sector = ((ang + np.pi) / (2 * np.pi) * CROWN_SECTORS).astype(int) % CROWN_SECTORS
-    occ = np.zeros((nb, CROWN_SECTORS), bool)
-    occ[b[far], sector[far]] = True
-    frac = np.where(total >= 5, out / np.maximum(total, 1), np.nan)
-    frac = np.where(occ.sum(axis=1) >= CROWN_SECTORS // 2, frac, np.minimum(frac, 0.0))
-    return edges[:-1], frac
-
-
-def crown_base(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
-               height: float | None, cfg: Config, voxel: float = 0.05,
-               window_m: float = 4.0) -> float | None:
-    """Step 5: the lowest slice from which at least 70 % of the slices in the next
-    ``window_m`` (or up to the top) have a branch fraction ≥ ``crown_fraction``.
-
-    ``p``, ``h``: this stem's own column points (nearest axis) and heights. A shrub at the
-    stem foot or a dead stub raises the fraction for a slice or two, the crown for good."""
-    if not slices:
-        return None
-    top = height if height is not None else float(h.max(initial=0.0))
-    lo, frac = branch_fraction(p, h, axis, slices, top, cfg, voxel)
-    crown = frac >= cfg.measure.crown_fraction
-    win = max(2, int(round(window_m / cfg.measure.track_step_m)))
-    for i in np.flatnonzero(crown):
-        w = frac[i:i + win]
-        ok = np.isfinite(w)
-        if ok.sum() and crown[i:i + win][ok].mean() >= 0.7:
-            return float(lo[i])
-    return None
 
 
 def stem_volume(slices: list[StemSlice], dbh_r: float, height: float | None, cfg: Config,
