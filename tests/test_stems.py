@@ -409,3 +409,28 @@ def test_neighbour_crown_over_the_axis_is_not_the_height():
     assert abs(heights[0] - 10.0) <= 0.3  # was 16.8: the neighbour's crown over the axis
     assert abs(heights[1] - 18.5) <= 0.3
     assert visible.all()
+
+
+def test_neighbour_crown_from_one_side_is_not_the_crown_base():
+    """A stem (r 0.15 m, top 16 m) with its own crown all round it from 10 m, and a neighbour's
+    crown reaching into its column from +x over 7–10 m: the crown base is its own, not 7 m."""
+    from stemmap.stems.axis import StemAxis
+    from stemmap.stems.crown import crown_base
+    rng = np.random.default_rng(5)
+    r = 0.15
+    hs = rng.uniform(0.3, 16.0, 60000)
+    az = rng.uniform(0, 2 * np.pi, hs.size)
+    bark = np.column_stack([r * np.cos(az), r * np.sin(az), hs])
+
+    def blob(n, h0, h1, az0, az1):  # crown voxels 0.2–1.0 m beyond the bark in an azimuth range
+        a = rng.uniform(az0, az1, n)
+        d = r + rng.uniform(0.2, 1.0, n)
+        return np.column_stack([d * np.cos(a), d * np.sin(a), rng.uniform(h0, h1, n)])
+
+    own = blob(40000, 10.0, 16.0, 0, 2 * np.pi)
+    neighbour = blob(15000, 7.0, 10.0, -np.pi / 3, np.pi / 3)  # a 120° arc toward the neighbour
+    p = np.vstack([bark, own, neighbour])
+    slices = [StemSlice(h, 0.0, 0.0, r, 0.002, 360.0, 100) for h in np.arange(0.5, 16.0, 0.25)]
+    axis = StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 16.0)
+    cb = crown_base(p, p[:, 2].copy(), axis, slices, 16.0, Config(), 0.05)
+    assert cb is not None and abs(cb - 10.0) <= 0.3  # was 7.0: the neighbour's crown

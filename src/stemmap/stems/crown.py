@@ -16,6 +16,10 @@ BASIN_SMOOTH = 3  # canopy tops: the raster is smoothed over this many cells
 OWN_TOP_FRACTION = 0.5  # a tree's own canopy top is at least this fraction of its column's top
 TOP_GAP_M = 0.5  # an empty height band of this above a tree's canopy ends the tree, m
 CROWN_SECTORS = 8  # crown base: branches must show in at least half of these azimuth sectors
+CROWN_SPREAD = 0.6  # crown base: the mean direction (resultant length, 0..1) of the branch voxels
+# (their unit directions from the axis) is at most this: they spread over more than a half circle (2/π ≈ 0.64)
+CROWN_SPREAD_BAND_M = 0.5  # ... over this height band from the base up, m
+
 
 def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
                    k: int = 4, cand: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -185,17 +189,28 @@ def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii:
     return heights, visible
 
 
+def _sums_upward(v: np.ndarray, k: int) -> np.ndarray:
+    """Sums of v over the windows [i, i + k)."""
+    return np.convolve(v, np.ones(k))[k - 1:k - 1 + len(v)]
+
+
 def branch_fraction(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
-                    top: float, cfg: Config, voxel: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+                    top: float, cfg: Config, voxel: float = 0.05,
+                    band_m: float = CROWN_SPREAD_BAND_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step 5a: per slice of ``track_step_m`` from the bottom of the detection slice to ``top``,
     the fraction of the occupied voxels (one point per ``voxel``, so that it measures occupied
     space, not point density) that lie farther than r(h) + ``crown_gap_m`` from the axis,
-    within ``CROWN_NEAR_M`` of the bark. Returns (slice bottoms, fractions; NaN where < 5 voxels)."""
+    within ``CROWN_NEAR_M`` of the bark (0 where they show in fewer than half the
+    ``CROWN_SECTORS`` azimuth sectors), and how one-sided these branch voxels are over the
+    ``band_m`` from the slice up: the length of the mean of their unit directions from the axis
+    (0: all round the stem, 1: all on one side). Returns (slice bottoms, fractions — NaN where
+    < 5 voxels —, one-sidedness — 1 where there are no branch voxels)."""
     m = cfg.measure
     step = m.track_step_m
     edges = np.arange(cfg.stems.slice_low_m, top + step, step)
     if len(edges) < 2 or not len(p):
-        return edges[:-1], np.full(max(len(edges) - 1, 0), np.nan)
+        n = max(len(edges) - 1, 0)
+        return edges[:-1], np.full(n, np.nan), np.ones(n)
     ijk = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
     span = ijk.max(axis=0) + 1
     _, first = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_index=True)
@@ -203,40 +218,49 @@ def branch_fraction(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[S
     Hs = np.array([s.h for s in slices])
     Rs = np.array([s.r for s in slices])
     rel = pp[:, :2] - axis.xy(hp)
-    d = np.hypot(rel[:, 0], rel[:, 1]) - np.interp(hp, Hs, Rs)
+    rho = np.hypot(rel[:, 0], rel[:, 1])
+    d = rho - np.interp(hp, Hs, Rs)
     inside = d <= CROWN_NEAR_M
     nb = len(edges) - 1
     b = np.digitize(hp[inside], edges) - 1
     valid = (b >= 0) & (b < nb)
     far = valid & (d[inside] > m.crown_gap_m)
     total = np.bincount(b[valid], minlength=nb).astype(float)
-    out = np.bincount(b[far], minlength=nb)
-    # azimuth sectors holding branch voxels: the own crown surrounds the stem, a neighbour's
-    # crown reaching in comes from one side
+    out = np.bincount(b[far], minlength=nb).astype(float)
+    # the own crown surrounds the stem; a neighbour's crown reaching in comes from one side:
+    # azimuth sectors holding branch voxels, and the mean of their directions
     ang = np.arctan2(rel[inside, 1], rel[inside, 0])
     sector = ((ang + np.pi) / (2 * np.pi) * CROWN_SECTORS).astype(int) % CROWN_SECTORS
     occ = np.zeros((nb, CROWN_SECTORS), bool)
     occ[b[far], sector[far]] = True
     frac = np.where(total >= 5, out / np.maximum(total, 1), np.nan)
     frac = np.where(occ.sum(axis=1) >= CROWN_SECTORS // 2, frac, np.minimum(frac, 0.0))
-    return edges[:-1], frac
+    u = rel[inside][far] / np.maximum(rho[inside][far], 1e-9)[:, None]
+    k = max(1, int(round(band_m / step)))
+    ux = _sums_upward(np.bincount(b[far], u[:, 0], minlength=nb), k)
+    uy = _sums_upward(np.bincount(b[far], u[:, 1], minlength=nb), k)
+    n = _sums_upward(out, k)
+    side = np.where(n > 0, np.hypot(ux, uy) / np.maximum(n, 1), 1.0)
+    return edges[:-1], frac, side
 
 
 def crown_base(p: np.ndarray, h: np.ndarray, axis: StemAxis, slices: list[StemSlice],
                height: float | None, cfg: Config, voxel: float = 0.05,
                window_m: float = 4.0) -> float | None:
-    """Step 5: the lowest slice from which at least 70 % of the slices in the next
-    ``window_m`` (or up to the top) have a branch fraction ≥ ``crown_fraction``.
+    """Step 5: the lowest slice whose branch voxels surround the stem (one-sidedness ≤
+    ``CROWN_SPREAD``) from which at least 70 % of the slices in the next ``window_m`` (or up to
+    the top) have a branch fraction ≥ ``crown_fraction``.
 
     ``p``, ``h``: this stem's own column points (nearest axis) and heights. A shrub at the
-    stem foot or a dead stub raises the fraction for a slice or two, the crown for good."""
+    stem foot or a dead stub raises the fraction for a slice or two, the crown for good; a
+    neighbour's crown wrapping round the stem below its own comes from the neighbour's side."""
     if not slices:
         return None
     top = height if height is not None else float(h.max(initial=0.0))
-    lo, frac = branch_fraction(p, h, axis, slices, top, cfg, voxel)
+    lo, frac, side = branch_fraction(p, h, axis, slices, top, cfg, voxel)
     crown = frac >= cfg.measure.crown_fraction
     win = max(2, int(round(window_m / cfg.measure.track_step_m)))
-    for i in np.flatnonzero(crown):
+    for i in np.flatnonzero(crown & (side <= CROWN_SPREAD)):
         w = frac[i:i + win]
         ok = np.isfinite(w)
         if ok.sum() and crown[i:i + win][ok].mean() >= 0.7:

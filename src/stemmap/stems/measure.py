@@ -36,6 +36,7 @@ from ..geometry.circle import Circle, arc_coverage_deg, fit_algebraic
 from ..inventory import Tree
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
+from .section import dbh_from_section
 from .detect import StemCandidate, fast_median, opaque_ransac, refine_circle, trim_arc_edges
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
@@ -61,6 +62,7 @@ class StemMeasurement:
     crown_base_m: float | None = None
     volume_m3: float | None = None
     quality: float = 0.0
+    band: float = 0.02  # inlier band of the stem's circle fits (from the point spacing), m
     column: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
 
@@ -445,25 +447,47 @@ def dbh_from_taper(slices: list[StemSlice], axis: StemAxis, taper: float, cfg: C
                   int(sum(q.n for q in low)), float(max(q.arc_deg for q in low)))
 
 
-def blend_with_taper(sm: StemMeasurement, taper: float | None, cfg: Config, span: tuple[float, float] = (0.5, 2.5),
+def stem_taper(sm: StemMeasurement, taper: float | None, cfg: Config) -> float | None:
+    """Step 3c': the stem's own taper dr/dh over 4 m above breast height (Theil–Sen through its
+    tracked radii) when it was followed that far, else the plot's (None when unknown)."""
+    hb = cfg.measure.breast_height_m
+    own = [q for q in sm.slices if 0.0 <= q.h - hb <= 4.0]
+    if len(own) >= 8:
+        return float(np.clip(_theil_sen(np.array([q.h for q in own]), np.array([q.r for q in own]))[1], -0.03, 0.0))
+    return taper
+
+
+def blend_with_taper(sm: StemMeasurement, taper: float, cfg: Config, span: tuple[float, float] = (0.5, 2.5),
                      tolerance: float = 0.1) -> None:
-    """Step 3h: a second DBH from the stem just above breast height (tracked radii ``span``
-    m above it, carried down along the plot taper), where shrubs and mixed pixels at the foot
-    matter less. The two are averaged when they agree within ``tolerance`` (relative); when
-    they do not, the breast-height section was spoilt and the one from above is kept."""
+    """Step 3h (fallback when the section gives no DBH): a second DBH from the tracked radii
+    ``span`` m above breast height carried down along ``taper``, averaged with the breast-height
+    one when they agree within ``tolerance`` (relative); when they do not, the breast-height
+    section was spoilt and the one from above is kept."""
     hb = cfg.measure.breast_height_m
     up = [q for q in sm.slices if span[0] <= q.h - hb <= span[1]]
     if len(up) < 4:
-        return
-    own = [q for q in sm.slices if 0.0 <= q.h - hb <= 4.0]
-    if len(own) >= 8:  # the stem's own taper when it was followed far enough
-        taper = float(np.clip(_theil_sen(np.array([q.h for q in own]), np.array([q.r for q in own]))[1], -0.03, 0.0))
-    if taper is None:
         return
     r_up = float(np.median([q.r - taper * (q.h - hb) for q in up]))
     r = 0.5 * (sm.dbh.r + r_up) if abs(sm.dbh.r - r_up) <= tolerance * r_up else r_up
     c = sm.dbh
     sm.dbh = Circle(c.cx, c.cy, r, c.rmse, c.n, c.arc_deg)
+
+
+def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config) -> None:
+    """Step 3h: the DBH from the section above breast height (:mod:`.section`: many slabs,
+    a common ovality where the arcs allow it), else ``blend_with_taper``; the breast-height
+    DBH stays when the taper that carries radii down to it is unknown."""
+    if taper is None:
+        return
+    m = cfg.measure
+    p = xyz[sm.column]
+    p = p[p[:, 2] - sm.axis.z0 >= m.breast_height_m]
+    fit = dbh_from_section(p, sm.axis, sm.dbh.r, taper, m.breast_height_m, sm.band, m.outlier_sigma)
+    if fit is None:
+        blend_with_taper(sm, taper, cfg)
+        return
+    c = sm.dbh
+    sm.dbh = Circle(c.cx, c.cy, fit[0], c.rmse, c.n, max(c.arc_deg, fit[1]))
 
 
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
@@ -512,6 +536,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
             continue
         sm = _stem_at(c, axis, slices, agreement, col, ground, cfg)
         if sm is not None:
+            sm.band = band
             measured.append(sm)
     taper = plot_taper(measured, cfg)
     # a breast-height fit far rougher than the plot's bark (a shrub or a neighbour's branch
@@ -524,7 +549,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
                 measured.remove(sm)
                 hidden.append((sm.slices, sm.axis, sm.column))
     for sm in measured:
-        blend_with_taper(sm, taper, cfg)
+        dbh_above(sm, xyz, stem_taper(sm, taper, cfg), cfg)
     for slices, axis, col in hidden:
         c = dbh_from_taper(slices, axis, 0.0 if taper is None else taper, cfg)
         if c is not None:

@@ -1,0 +1,138 @@
+"""DBH from the stem section just above breast height (step 3h of :mod:`.measure`).
+
+One slab at 1.3 m holds few points on a stem far from every station, and its circle is the
+local curvature of whatever arc the stations saw. The section above it holds many more:
+
+1. ``section_circles`` — thin slabs every ``SLICE_STEP_M`` PERPENDICULAR to the axis from
+   ``SECTION_M[0]`` to ``SECTION_M[1]`` above breast height; in each the robust circle from the
+   radius the DBH and the taper predict (branches, mixed pixels and blooming at the silhouette
+   rejected by the asymmetric k·σ bounds); a slab whose radius strays more than
+   ``MAX_STRAY`` from the prediction (a whorl, a shrub) is dropped.
+2. ``fit_common_ovality`` — real stems are oval (axis ratios 0.9–1.0 are common), so a circle
+   fitted to a partial arc measures the curvature of the side that was seen, not the stem.
+   Where the stations saw most of the circumference (``OVAL_MIN_ARC_DEG``), every slab's
+   centre and mean radius and ONE second harmonic of the cross-section shared by all slabs,
+   ``ρ(φ) = r_j + a cos 2φ + b sin 2φ``, are fitted together by Gauss–Newton (the slabs'
+   3×3 blocks eliminated by their Schur complement), with a ridge prior of
+   ``OVALITY_PRIOR`` · r on (a, b). The mean radius r_j is the area-equivalent radius to first
+   order. On narrower arcs the ovality cannot be told from the footprint blooming at the
+   silhouette edges, and the circles stay.
+3. ``dbh_from_section`` — the radii carried down to breast height along the stem's taper; the
+   median is the DBH radius.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .axis import StemAxis, axis_frame
+from .detect import fast_median, refine_circle
+
+SECTION_M = (0.3, 2.5)  # the slabs' span above breast height, m
+SLICE_STEP_M = 0.1  # spacing (and thickness) of the slabs along the axis, m
+MAX_STRAY = 0.2  # a slab radius farther than this (relative) from the prediction is dropped
+MIN_SLABS = 3
+OVAL_MIN_ARC_DEG = 200.0  # the slabs' arcs cover at least this much for the ovality fit, degrees
+OVALITY_PRIOR = 0.02  # prior σ of the second harmonic's amplitude relative to the radius
+K_OUT = 2.0  # outward residuals beyond this many σ are rejected (mixed pixels, blooming)
+
+
+def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
+                    k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Step 1: circles of the perpendicular slabs above breast height.
+
+    Returns (uv of the points in the axis frame at breast height, slab index per point (-1:
+    none), circles (m, 3) as cx, cy, r in that frame, slab offsets above breast height (m),
+    the circles' arcs (degrees))."""
+    s, uv, _, _ = axis_frame(p, axis, hb)
+    offsets = np.arange(SECTION_M[0], SECTION_M[1] + 1e-9, SLICE_STEP_M)
+    slab = np.floor((s - offsets[0]) / SLICE_STEP_M + 0.5).astype(np.int64)
+    slab[(slab < 0) | (slab >= len(offsets))] = -1
+    circles, used, arcs, sid = [], [], [], np.full(len(p), -1)
+    for j in np.unique(slab[slab >= 0]):
+        m = np.flatnonzero(slab == j)
+        if len(m) < 8:
+            continue
+        r0 = r_bh + taper * offsets[j]
+        c = refine_circle(uv[m], (0.0, 0.0, r0), 2 * band, k, k_out=K_OUT)
+        if c is None or abs(c.r - r0) > MAX_STRAY * r0:
+            continue
+        sid[m] = len(circles)
+        circles.append((c.cx, c.cy, c.r))
+        used.append(offsets[j])
+        arcs.append(c.arc_deg)
+    return uv, sid, np.array(circles).reshape(-1, 3), np.array(used), np.array(arcs)
+
+
+def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, band: float, k: float,
+                       k_out: float = K_OUT, prior: float = OVALITY_PRIOR,
+                       iterations: int = 12) -> tuple[np.ndarray, np.ndarray] | None:
+    """Step 2: the slabs' centres and mean radii with one second harmonic shared by all.
+
+    ``uv``, ``sid``: the points and their slab (every sid ≥ 0); ``circles`` (m, 3) the start.
+    Returns (circles (m, 3) with the mean radii, (a, b) the harmonic in m) or None when the
+    system is singular or too few points stay."""
+    m = len(circles)
+    C = circles.astype(float).copy()
+    ab = np.zeros(2)
+    sigma = band
+    e = np.hypot(uv[:, 0] - C[sid, 0], uv[:, 1] - C[sid, 1]) - C[sid, 2]
+    inl = np.abs(e) <= 2 * band
+    for _ in range(iterations):
+        if inl.sum() < 6 * m:
+            return None
+        q, j = uv[inl], sid[inl]
+        dx, dy = q[:, 0] - C[j, 0], q[:, 1] - C[j, 1]
+        d = np.maximum(np.hypot(dx, dy), 1e-9)
+        phi = np.arctan2(dy, dx)
+        h = np.column_stack([np.cos(2 * phi), np.sin(2 * phi)])
+        res = d - C[j, 2] - h @ ab
+        Jc = -np.column_stack([dx / d, dy / d, np.ones_like(d)])  # d res / d (cx, cy, r)
+        Jh = -h  # d res / d (a, b)
+        # normal equations: per-slab 3×3 blocks A, couplings B (3×2), shared 2×2 D
+        A = np.stack([np.stack([np.bincount(j, Jc[:, a] * Jc[:, b], minlength=m) for b in range(3)], -1)
+                      for a in range(3)], 1)
+        B = np.stack([np.stack([np.bincount(j, Jc[:, a] * Jh[:, b], minlength=m) for b in range(2)], -1)
+                      for a in range(3)], 1)
+        gc = -np.stack([np.bincount(j, Jc[:, a] * res, minlength=m) for a in range(3)], -1)
+        D = Jh.T @ Jh
+        gh = -Jh.T @ res
+        lam = (sigma / (prior * float(np.median(C[:, 2])))) ** 2
+        D = D + lam * np.eye(2)
+        gh = gh - lam * ab
+        A = A + 1e-12 * np.eye(3)
+        try:
+            AiB = np.linalg.solve(A, B)  # (m, 3, 2)
+            Aig = np.linalg.solve(A, gc[..., None])[..., 0]  # (m, 3)
+            S = D - np.einsum("mai,maj->ij", B, AiB)
+            dab = np.linalg.solve(S, gh - np.einsum("mai,ma->i", B, Aig))
+        except np.linalg.LinAlgError:
+            return None
+        dC = Aig - AiB @ dab
+        C += dC
+        ab += dab
+        dx, dy = uv[:, 0] - C[sid, 0], uv[:, 1] - C[sid, 1]
+        phi = np.arctan2(dy, dx)
+        e = np.hypot(dx, dy) - C[sid, 2] - ab[0] * np.cos(2 * phi) - ab[1] * np.sin(2 * phi)
+        med = fast_median(e[inl])
+        sigma = max(1.4826 * fast_median(np.abs(e[inl] - med)), 0.002)
+        new = (e >= med - k * sigma) & (e <= med + k_out * sigma)
+        if np.array_equal(new, inl) and max(np.abs(dC).max(), np.abs(dab).max()) < 1e-5:
+            break
+        inl = new
+    return C, ab
+
+
+def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
+                     k: float) -> tuple[float, float] | None:
+    """Step 3: the breast-height radius from the section above it and the slabs' arc
+    coverage (degrees, the slabs' median); None with fewer than ``MIN_SLABS`` slabs."""
+    uv, sid, circles, offsets, arcs = section_circles(p, axis, r_bh, taper, hb, band, k)
+    if len(circles) < MIN_SLABS:
+        return None
+    use = sid >= 0
+    arc = float(np.median(arcs))
+    if arc >= OVAL_MIN_ARC_DEG:
+        fit = fit_common_ovality(uv[use], sid[use], circles, band, k)
+        if fit is not None and np.all(np.abs(fit[0][:, 2] - circles[:, 2]) <= MAX_STRAY * circles[:, 2]):
+            circles = fit[0]
+    return float(np.median(circles[:, 2] - taper * offsets)), arc
