@@ -434,3 +434,27 @@ def test_neighbour_crown_from_one_side_is_not_the_crown_base():
     axis = StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 16.0)
     cb = crown_base(p, p[:, 2].copy(), axis, slices, 16.0, Config(), 0.05)
     assert cb is not None and abs(cb - 10.0) <= 0.3  # was 7.0: the neighbour's crown
+
+
+def test_section_ovality_recovers_the_area_equivalent_dbh():
+    """An oval stem (axis ratio 0.9) seen over 250° of its circumference: the slab circles
+    measure the curvature of the side seen; the common second harmonic recovers the
+    area-equivalent DBH within 3 mm (the circles alone are off by more than 1 cm)."""
+    from stemmap.stems.axis import StemAxis
+    from stemmap.stems.section import dbh_from_section, section_circles
+
+    rng = np.random.default_rng(11)
+    r_eq, q, taper = 0.16, 0.9, -0.008  # area-equivalent radius, axis ratio, dr/dh
+    a, b = r_eq / np.sqrt(q), r_eq * np.sqrt(q)
+    h = rng.uniform(1.3, 4.0, 40000)
+    phi = rng.uniform(np.radians(-35), np.radians(215), len(h))  # the side of the minor axis
+    scale = 1 + taper * (h - 1.3) / r_eq
+    xy = np.column_stack([a * np.cos(phi), b * np.sin(phi)]) * scale[:, None]
+    xy += rng.normal(0, 0.003, xy.shape)
+    p = np.column_stack([xy, h])
+    axis = StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 20.0)
+    r, arc = dbh_from_section(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
+    assert arc >= 240
+    assert abs(200 * r - 200 * r_eq) <= 0.3
+    _, _, circles, offsets, _ = section_circles(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
+    assert abs(200 * np.median(circles[:, 2] - taper * offsets) - 200 * r_eq) > 1.0
