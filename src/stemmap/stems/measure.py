@@ -9,14 +9,19 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
 3. ``measure_dbh`` — the slab of half-thickness ``dbh_slice_m`` PERPENDICULAR to the axis at
    ``breast_height_m``, projected onto the plane normal to the axis; RANSAC (which drops
    branches and shrubs), then the robust circle fit (algebraic start, geometric least squares,
-   rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming).
-4. ``assign_crowns`` (:mod:`.crown`) — every point above breast height goes to the nearest stem axis within
-   a reach that grows with height; a canopy-height raster with isolated spikes removed gives
+   rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming);
+   ``dbh_along_stem`` fits five such slabs around breast height (a Theil–Sen line), and
+   ``dbh_above`` refines the radius from the section above it (:mod:`.section`: many slabs
+   carried down along the taper, weak silhouette returns left out, a common ovality where
+   the arcs allow it).
+4. ``assign_crowns`` (:mod:`.crown`) — every point above breast height goes to the nearest
+   stem axis within a reach that grows with height; a canopy-height raster with isolated spikes removed gives
    each tree's height and whether its top was seen; cells whose canopy climbs to a top nearer
    another stem (a neighbour's crown over the axis) and canopy above a vertical gap are not
    the tree's.
 5. ``crown_base`` (:mod:`.crown`) — scanning upward, the lowest height where the points beyond
-   r + ``crown_gap_m`` from the axis persistently make up ``crown_fraction`` of the slice.
+   r + ``crown_gap_m`` from the axis persistently make up ``crown_fraction`` of the slice and
+   surround the stem (not one-sided: a neighbour's crown).
 6. ``stem_volume`` — Smalian sections through the measured diameters, extrapolated to the
    top with a fitted taper exponent.
 7. ``remove_duplicates`` — two candidates with overlapping circles at breast height are one
@@ -32,12 +37,13 @@ import numpy as np
 
 from ..config import Config
 from ..errors import NoTreesError
-from ..geometry.circle import Circle, arc_coverage_deg, fit_algebraic
+from ..geometry.circle import Circle, fit_algebraic
 from ..inventory import Tree
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
-from .section import dbh_from_section
-from .detect import StemCandidate, fast_median, opaque_ransac, refine_circle, trim_arc_edges
+from .section import (OVAL_MIN_ARC_CLEAN_DEG, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
+                      strong_returns)
+from .detect import StemCandidate, opaque_ransac, refine_circle
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
 MIN_ARC_DEG = 60.0
@@ -256,84 +262,6 @@ def dbh_along_stem(p: np.ndarray, axis: StemAxis, r_guess: float, cfg: Config, b
     return Circle(ref.cx, ref.cy, r_bh, ref.rmse, ref.n, ref.arc_deg), agreement
 
 
-def fit_tapered_section(p: np.ndarray, axis: StemAxis, start: Circle, hb: float, band: float,
-                        k: float, k_out: float, span: tuple[float, float] = (-0.4, 0.8),
-                        iterations: int = 12) -> tuple[Circle, float] | None:
-    """Step 3f: the stem section from ``span`` (m along the axis around breast height) at
-    once: a tapered cylinder, centre c + b·s and radius r + t·s at axial distance s, fitted
-    by Gauss–Newton on the orthogonal residuals. Points start within ``2·band`` of the
-    ``start`` circle; every iteration keeps residuals within [med − k·σ, med + k_out·σ]
-    (mixed pixels and footprint blooming lie outside the bark) and leaves out the arcs'
-    tangent edges (``trim_arc_edges``). Returns (the breast-height circle in the axis plane,
-    the taper t) or None when too few points support it."""
-    s, uv, _, _ = axis_frame(p, axis, hb)
-    sel = (s >= span[0]) & (s <= span[1])
-    s, uv = s[sel], uv[sel]
-    x = np.array([start.cx, start.cy, 0.0, 0.0, start.r, 0.0])
-
-    def resid(x):
-        dx = uv[:, 0] - x[0] - x[2] * s
-        dy = uv[:, 1] - x[1] - x[3] * s
-        d = np.maximum(np.hypot(dx, dy), 1e-9)
-        return d - x[4] - x[5] * s, dx / d, dy / d
-
-    e, _, _ = resid(x)
-    inl = np.abs(e) <= 2 * band
-    if inl.sum() < 20:
-        return None
-    for it in range(iterations):
-        e, ux, uy = resid(x)
-        J = np.column_stack([-ux, -uy, -ux * s, -uy * s, -np.ones_like(s), -s])[inl]
-        try:
-            step = np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), -J.T @ e[inl])
-        except np.linalg.LinAlgError:
-            return None
-        x = x + step
-        e, _, _ = resid(x)
-        med = fast_median(e[inl])
-        sigma = max(1.4826 * fast_median(np.abs(e[inl] - med)), 0.002)
-        new = (e >= med - k * sigma) & (e <= med + k_out * sigma)
-        phi = np.arctan2(uv[:, 1] - x[1] - x[3] * s, uv[:, 0] - x[0] - x[2] * s)
-        new[new] &= trim_arc_edges(phi[new], EDGE_TRIM)
-        if new.sum() < 20:
-            return None
-        if np.array_equal(new, inl) and np.abs(step).max() < 1e-5:
-            break
-        inl = new
-    e, _, _ = resid(x)
-    phi = np.arctan2(uv[inl, 1] - x[1] - x[3] * s[inl], uv[inl, 0] - x[0] - x[2] * s[inl])
-    arc = arc_coverage_deg(np.column_stack([np.cos(phi), np.sin(phi)]), 0.0, 0.0)
-    return Circle(float(x[0]), float(x[1]), float(abs(x[4])), float(np.sqrt(np.mean(e[inl] ** 2))),
-                  int(inl.sum()), arc), float(x[5])
-
-
-def dbh_tapered(p: np.ndarray, axis: StemAxis, c: Circle, slices: list[StemSlice], z0: float,
-                cfg: Config, band: float, span: tuple[float, float] = (-0.4, 0.8)) -> Circle | None:
-    """Step 3g: the breast-height circle from the tapered section (``fit_tapered_section``)
-    on the axis through the slab circle ``c``, started at the median radius of the tracked
-    slices in the section (a shrub against one slab does not move it); None when the fit
-    does not support a radius within 15 % of that start."""
-    hb = cfg.measure.breast_height_m
-    ax = StemAxis(axis.x0, axis.y0, axis.bx, axis.by, z0, axis.h_top)
-    shift = np.array([c.cx, c.cy]) - ax.xy(hb)
-    ax.x0 += shift[0]
-    ax.y0 += shift[1]
-    r_sl = [q.r for q in slices if span[0] <= q.h - hb <= span[1]]
-    r0 = float(np.median(r_sl)) if len(r_sl) >= 3 else c.r
-    fit = fit_tapered_section(p, ax, Circle(0.0, 0.0, r0, c.rmse, c.n, c.arc_deg), hb, band,
-                              cfg.measure.outlier_sigma, DBH_K_OUT, span)
-    if fit is None:
-        return None
-    t, _ = fit
-    if abs(t.r - r0) > max(0.15 * r0, 0.01) or np.hypot(t.cx, t.cy) > 0.25 * r0 + 0.01:
-        return None
-    _, _, c3, E = axis_frame(np.zeros((1, 3)), ax, hb)
-    centre = c3 + t.cx * E[0] + t.cy * E[1]
-    u = ax.direction
-    centre = centre + u * ((c3[2] - centre[2]) / u[2])
-    return Circle(float(centre[0]), float(centre[1]), t.r, t.rmse, t.n, t.arc_deg)
-
-
 def stem_volume(slices: list[StemSlice], dbh_r: float, height: float | None, cfg: Config,
                 lean_deg: float) -> float | None:
     """Step 6: stem volume (m³) by Smalian sections of 0.1 m.
@@ -473,16 +401,26 @@ def blend_with_taper(sm: StemMeasurement, taper: float, cfg: Config, span: tuple
     sm.dbh = Circle(c.cx, c.cy, r, c.rmse, c.n, c.arc_deg)
 
 
-def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config) -> None:
+def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
+              intensity: np.ndarray | None = None, source: np.ndarray | None = None) -> None:
     """Step 3h: the DBH from the section above breast height (:mod:`.section`: many slabs,
-    a common ovality where the arcs allow it), else ``blend_with_taper``; the breast-height
-    DBH stays when the taper that carries radii down to it is unknown."""
+    a common ovality where the arcs allow it; weak returns at the silhouettes left out when
+    the cloud has intensities), else ``blend_with_taper``; the breast-height DBH stays when
+    the taper that carries radii down to it is unknown."""
     if taper is None:
         return
     m = cfg.measure
-    p = xyz[sm.column]
-    p = p[p[:, 2] - sm.axis.z0 >= m.breast_height_m]
-    fit = dbh_from_section(p, sm.axis, sm.dbh.r, taper, m.breast_height_m, sm.band, m.outlier_sigma)
+    hb = m.breast_height_m
+    h = xyz[sm.column, 2] - sm.axis.z0
+    lo, hi = hb + SECTION_M[0] - SLICE_STEP_M, hb + SECTION_M[1] + SLICE_STEP_M
+    col = sm.column[(h >= lo) & (h <= hi)]
+    d = np.hypot(*(xyz[col, :2] - sm.axis.xy(xyz[col, 2] - sm.axis.z0)).T)
+    col = col[d <= 1.4 * sm.dbh.r + 0.05]  # the stem's section, not the branches around it
+    strong = strong_returns(None if intensity is None else intensity[col],
+                            None if source is None else source[col])
+    p = xyz[col] if strong is None else xyz[col[strong]]
+    fit = dbh_from_section(p, sm.axis, sm.dbh.r, taper, hb, sm.band, m.outlier_sigma,
+                           OVAL_MIN_ARC_DEG if strong is None else OVAL_MIN_ARC_CLEAN_DEG)
     if fit is None:
         blend_with_taper(sm, taper, cfg)
         return
@@ -492,12 +430,14 @@ def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Co
 
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
                   hag: np.ndarray | None = None, seed: int = 0,
-                  progress: Callable[[int], None] | None = None) -> list[Tree]:
+                  progress: Callable[[int], None] | None = None, intensity: np.ndarray | None = None,
+                  source: np.ndarray | None = None) -> list[Tree]:
     """Trees from stem candidates: track (1), axis (2), DBH (3) per stem, duplicates (7),
     crowns and heights (4), crown base (5), volume (6).
 
     ``hag``: heights above ground of ``xyz`` when already known; ``progress(n)`` is called
-    after each candidate. Raises NoTreesError when no candidate survives the measurement."""
+    after each candidate; ``intensity`` and ``source`` (station number) per point, when the
+    cloud has them, let the DBH leave out weak returns at the stems' silhouettes. Raises NoTreesError when no candidate survives the measurement."""
     cfg = cfg or Config()
     m = cfg.measure
     xyz = np.asarray(xyz, float)
@@ -529,8 +469,6 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
         c = None
         if near_bh:
             c, agreement = dbh_along_stem(p, axis, float(np.median(near_bh)), cfg, band, rng)
-            if c is not None:
-                c = dbh_tapered(p, axis, c, slices, z0, cfg, band) or c
         if c is None:
             hidden.append((slices, axis, col))
             continue
@@ -549,7 +487,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
                 measured.remove(sm)
                 hidden.append((sm.slices, sm.axis, sm.column))
     for sm in measured:
-        dbh_above(sm, xyz, stem_taper(sm, taper, cfg), cfg)
+        dbh_above(sm, xyz, stem_taper(sm, taper, cfg), cfg, intensity, source)
     for slices, axis, col in hidden:
         c = dbh_from_taper(slices, axis, 0.0 if taper is None else taper, cfg)
         if c is not None:

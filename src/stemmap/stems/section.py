@@ -16,9 +16,15 @@ local curvature of whatever arc the stations saw. The section above it holds man
    3×3 blocks eliminated by their Schur complement), with a ridge prior of
    ``OVALITY_PRIOR`` · r on (a, b). The mean radius r_j is the area-equivalent radius to first
    order. On narrower arcs the ovality cannot be told from the footprint blooming at the
-   silhouette edges, and the circles stay.
+   silhouette edges, and the circles stay (``OVAL_MIN_ARC_CLEAN_DEG`` when ``strong_returns``
+   removed the blooming).
 3. ``dbh_from_section`` — the radii carried down to breast height along the stem's taper; the
    median is the DBH radius.
+
+``strong_returns`` leaves out beforehand the returns of beams that were only partly on the
+bark or grazed it — at the silhouette edges, where the beam footprint makes a stem look wider
+(blooming) and mixed pixels lie between the stem and the background: they return markedly
+less energy than the same station's returns from the face of the stem.
 """
 from __future__ import annotations
 
@@ -32,8 +38,27 @@ SLICE_STEP_M = 0.1  # spacing (and thickness) of the slabs along the axis, m
 MAX_STRAY = 0.2  # a slab radius farther than this (relative) from the prediction is dropped
 MIN_SLABS = 3
 OVAL_MIN_ARC_DEG = 200.0  # the slabs' arcs cover at least this much for the ovality fit, degrees
+OVAL_MIN_ARC_CLEAN_DEG = 150.0  # ... when the weak returns at the silhouettes were left out
 OVALITY_PRIOR = 0.02  # prior σ of the second harmonic's amplitude relative to the radius
 K_OUT = 2.0  # outward residuals beyond this many σ are rejected (mixed pixels, blooming)
+WEAK_RETURN = 0.5  # returns below this fraction of the station's median intensity on the stem are left out
+
+
+def strong_returns(intensity: np.ndarray | None, source: np.ndarray | None,
+                   fraction: float = WEAK_RETURN) -> np.ndarray | None:
+    """Mask of the returns with an intensity of at least ``fraction`` of the median of the
+    same station's (``source``) returns; None without intensities (or when they are all
+    equal: a cloud that carries none)."""
+    if intensity is None or len(intensity) == 0 or np.ptp(intensity) == 0:
+        return None
+    inten = np.asarray(intensity, float)
+    if source is None:
+        return inten >= fraction * np.median(inten)
+    keep = np.zeros(len(inten), bool)
+    for k in np.unique(source):
+        m = source == k
+        keep[m] = inten[m] >= fraction * np.median(inten[m])
+    return keep
 
 
 def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
@@ -123,7 +148,7 @@ def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, ban
 
 
 def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                     k: float) -> tuple[float, float] | None:
+                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> tuple[float, float] | None:
     """Step 3: the breast-height radius from the section above it and the slabs' arc
     coverage (degrees, the slabs' median); None with fewer than ``MIN_SLABS`` slabs."""
     uv, sid, circles, offsets, arcs = section_circles(p, axis, r_bh, taper, hb, band, k)
@@ -131,7 +156,7 @@ def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, h
         return None
     use = sid >= 0
     arc = float(np.median(arcs))
-    if arc >= OVAL_MIN_ARC_DEG:
+    if arc >= min_oval_arc_deg:
         fit = fit_common_ovality(uv[use], sid[use], circles, band, k)
         if fit is not None and np.all(np.abs(fit[0][:, 2] - circles[:, 2]) <= MAX_STRAY * circles[:, 2]):
             circles = fit[0]
