@@ -58,10 +58,13 @@ def worker(tool: str, inputs: list[Path], result: Path, scratch: Path, dendro_se
             from stemmap.errors import NoTreesError
             from stemmap.inventory import read_trees_csv
             from stemmap.pipeline import inventory
-            from stemmap.register.stations import register_stations
             if tool == "stemmap":  # imported lazily by inventory()
+                from stemmap.allocator import keep_freed_memory
+                keep_freed_memory()  # as the CLI does
                 import stemmap.stems.detect  # noqa: F401
                 import stemmap.stems.measure  # noqa: F401
+            else:  # (a single merged cloud is not registered: `stemmap inventory` does not import it)
+                from stemmap.register.stations import register_stations
     except ImportError as exc:
         out.update(status="error", message=f"ImportError: {exc}", trees=[], timings_s={})
         result.write_text(json.dumps(out, default=_json_default))

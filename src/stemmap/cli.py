@@ -36,6 +36,9 @@ def _fail(msg: str, code: int = 1):
 
 def _run(fn):
     """Run a command body: user errors become one line on stderr and exit code 1."""
+    from .allocator import keep_freed_memory
+
+    keep_freed_memory()
     try:
         return fn()
     except StemmapError as exc:

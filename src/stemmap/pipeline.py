@@ -69,10 +69,13 @@ def register(clouds: list[Cloud], cfg: Config, steps: Steps):
 
 def scanned_area_m2(xyz: np.ndarray, cell: float = 1.0) -> float:
     """Area covered by the scan: occupied cells of a 1 m grid."""
-    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    ij -= ij.min(axis=0)
-    occupied = np.zeros(ij.max(axis=0) + 1, bool)
-    occupied[ij[:, 0], ij[:, 1]] = True
+    i = np.floor(xyz[:, 0] / cell).astype(np.int64)  # column by column: no (N, 2) temporaries
+    j = np.floor(xyz[:, 1] / cell).astype(np.int64)
+    i -= i.min()
+    j -= j.min()
+    ny = int(j.max()) + 1
+    occupied = np.zeros((int(i.max()) + 1) * ny, bool)
+    occupied[i * ny + j] = True
     return float(occupied.sum() * cell * cell)
 
 
@@ -120,7 +123,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
               plot: Plot | None = None, reference: Path | None = None, write_report: bool = True) -> Result:
     """The whole inventory of one plot: stations → registered cloud → trees and outputs."""
     from .stems.detect import detect_stems
-    from .stems.measure import label_points, measure_stems
+    from .stems.measure import ColumnIndex, label_points, measure_stems
 
     t0 = time.time()
     outdir = OutputDir(out, force)
@@ -145,7 +148,10 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 with steps.step("Detecting stems"):
                     candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
                 with steps.step("Measuring stems", total=len(candidates)) as advance:
-                    trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance)
+                    index = ColumnIndex(xyz[:, :2])
+                    trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance,
+                                          intensity=cloud.attrs.get("intensity"),
+                                          source=cloud.attrs.get("point_source_id"), index=index)
             except NoTreesError as exc:
                 raise NoTreesError(f"{where}: no trees found: {exc}") from None
             if plot and plot.radius_m:
@@ -166,7 +172,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                     rows = reg.rows()
                     reg.write_csv(outdir.path("stations.csv"))
                     summary["stations"] = rows
-                tid = label_points(xyz, hag, trees).astype(np.uint32)
+                tid = label_points(xyz, hag, trees, index=index).astype(np.uint32)
                 cls = classify_points(hag, tid)
                 out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid,
                                   **({"intensity": cloud.attrs["intensity"]} if "intensity" in cloud.attrs else {})},

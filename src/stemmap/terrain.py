@@ -33,7 +33,9 @@ def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0, max_tree:
         scale = np.sqrt(max_tree / n)
         n = max_tree
     idx = rng.choice(n, size=min(sample, n), replace=False) if n > sample else np.arange(n)
-    d, _ = cKDTree(xyz).query(xyz[idx], k=2)
+    # only distances are used, which do not depend on the tree's shape: the unbalanced tree
+    # builds twice as fast
+    d, _ = cKDTree(xyz, balanced_tree=False, compact_nodes=False).query(xyz[idx], k=2, workers=-1)
     return float(np.median(d[:, 1]) * scale)
 
 
@@ -43,16 +45,30 @@ def auto_cell_size(xyz: np.ndarray) -> float:
 
 
 def grid_minima(xyz: np.ndarray, cell: float) -> np.ndarray:
-    """Step 1: the lowest point of every occupied grid cell (its real x, y, z), (M, 3)."""
-    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    ij -= ij.min(axis=0)
-    key = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]
+    """Step 1: the lowest point of every occupied grid cell (its real x, y, z), (M, 3), in
+    cell order; of equally low points the first. One pass of ``np.minimum.at`` per cell
+    instead of sorting all points (the sort was a third of the ground fit)."""
+    i = np.floor(xyz[:, 0] / cell).astype(np.int64)
+    j = np.floor(xyz[:, 1] / cell).astype(np.int64)
+    i -= i.min()
+    j -= j.min()
+    key = i * (int(j.max()) + 1) + j
     z = xyz[:, 2]
-    zr = max(float(np.ptp(z)), 1e-9) * 1.0001
-    order = np.argsort(key + (z - z.min()) / zr, kind="stable")  # cell, then height inside it
+    n_cells = int(key.max()) + 1
+    if n_cells > 4 * len(key) + 1_000_000:  # a sparse cloud over a huge extent: sort instead
+        zr = max(float(np.ptp(z)), 1e-9) * 1.0001
+        order = np.argsort(key + (z - z.min()) / zr, kind="stable")  # cell, then height inside it
+        first = np.ones(len(order), bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        return xyz[order[first]]
+    zmin = np.full(n_cells, np.inf)
+    np.minimum.at(zmin, key, z)
+    low = np.flatnonzero(z == zmin[key])  # the lowest point(s) of every cell, in point order
+    k = key[low]
+    order = np.argsort(k, kind="stable")
     first = np.ones(len(order), bool)
-    first[1:] = key[order][1:] != key[order][:-1]
-    return xyz[order[first]]
+    first[1:] = k[order][1:] != k[order][:-1]
+    return xyz[low[order[first]]]
 
 
 def _local_plane_residuals(pts: np.ndarray, keep: np.ndarray, k: int) -> np.ndarray:
@@ -61,7 +77,7 @@ def _local_plane_residuals(pts: np.ndarray, keep: np.ndarray, k: int) -> np.ndar
     if len(kp) < 4:
         return np.zeros(len(pts))
     k = min(k, len(kp) - 1)
-    _, nb = cKDTree(kp[:, :2]).query(pts[:, :2], k=k + 1)
+    _, nb = cKDTree(kp[:, :2]).query(pts[:, :2], k=k + 1, workers=-1)
     nbp = kp[nb[:, 1:]]  # exclude the nearest (the point itself when it is kept)
     d = nbp - pts[:, None, :]
     A = np.concatenate([d[:, :, :2], np.ones(d.shape[:2] + (1,))], axis=2)
@@ -135,7 +151,7 @@ class GroundModel:
 
     def _extrapolate(self, xy: np.ndarray) -> np.ndarray:
         a, b, c = self.plane
-        _, nn = cKDTree(self.points[:, :2]).query(xy)
+        _, nn = cKDTree(self.points[:, :2]).query(xy, workers=-1)
         p = self.points[nn]
         resid = p[:, 2] - (a * p[:, 0] + b * p[:, 1] + c)
         return a * xy[:, 0] + b * xy[:, 1] + c + resid
@@ -175,16 +191,22 @@ def refine_to_surface(xyz: np.ndarray, model: "GroundModel", pts: np.ndarray, ba
         return pts
     cell = model.cell
     keys_pts = np.floor(pts[:, :2] / cell).astype(np.int64)
-    keys_near = np.floor(xyz[near, :2] / cell).astype(np.int64)
+    keys_near = np.column_stack([np.floor(xyz[near, 0] / cell), np.floor(xyz[near, 1] / cell)]).astype(np.int64)
     lo = np.minimum(keys_pts.min(0), keys_near.min(0))
     span = np.maximum(keys_pts.max(0), keys_near.max(0)) - lo + 1
     kp = (keys_pts[:, 0] - lo[0]) * span[1] + (keys_pts[:, 1] - lo[1])
     kn = (keys_near[:, 0] - lo[0]) * span[1] + (keys_near[:, 1] - lo[1])
-    uk, inv, cnt = np.unique(kn, return_inverse=True, return_counts=True)
-    mean_r = np.bincount(inv, weights=r[near]) / cnt
-    pos = np.searchsorted(uk, kp)
-    pos = np.clip(pos, 0, len(uk) - 1)
-    hit = (uk[pos] == kp) & (cnt[pos] >= 3)
+    n_cells = int(span[0] * span[1])
+    if n_cells <= 4 * len(kn) + 1_000_000:  # a dense count per cell: no sort of the points
+        cnt = np.bincount(kn, minlength=n_cells)
+        sum_r = np.bincount(kn, weights=r[near], minlength=n_cells)
+        hit = cnt[kp] >= 3
+        mean_r, pos = sum_r / np.maximum(cnt, 1), kp
+    else:
+        uk, inv, cnt = np.unique(kn, return_inverse=True, return_counts=True)
+        mean_r = np.bincount(inv, weights=r[near]) / cnt
+        pos = np.clip(np.searchsorted(uk, kp), 0, len(uk) - 1)
+        hit = (uk[pos] == kp) & (cnt[pos] >= 3)
     out = pts.copy()
     out[hit, 2] += mean_r[pos[hit]]
     return out
@@ -194,8 +216,8 @@ def _surface(xyz: np.ndarray, pts: np.ndarray, cell: float) -> GroundModel:
     """Rasterise the Delaunay surface through ``pts`` over the extent of ``xyz``."""
     plane = _robust_plane(pts)
     step = cell / 4.0
-    lo = xyz[:, :2].min(axis=0)
-    hi = xyz[:, :2].max(axis=0)
+    lo = np.array([xyz[:, 0].min(), xyz[:, 1].min()])  # (per column: 5× faster than axis=0)
+    hi = np.array([xyz[:, 0].max(), xyz[:, 1].max()])
     nx = int(np.ceil((hi[0] - lo[0]) / step)) + 2
     ny = int(np.ceil((hi[1] - lo[1]) / step)) + 2
     gx = lo[0] + step * np.arange(nx)
@@ -220,7 +242,8 @@ def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> GroundModel
     if len(xyz) < 10:
         raise StemmapError("too few points to model the ground")
     if len(xyz) > cfg.fit_points:  # a random subset keeps ground returns in every cell
-        xyz = xyz[np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False)]
+        # (np.take: three times faster than fancy indexing of the rows, same points)
+        xyz = np.take(xyz, np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False), axis=0)
     cell = cfg.cell_size_m or auto_cell_size(xyz)
     minima = grid_minima(xyz, cell)
     keep = robust_minima(minima, cfg.outlier_m, cfg.max_slope_deg)

@@ -42,6 +42,7 @@ SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these
 MAX_REL_RMSE = 0.2  # a fit residual beyond 20 % of the radius is a blob, not a trunk
 MAX_INSIDE_FRACTION = 0.01  # slice points deep inside the circle (< 0.6 r), relative to the
 # inliers: a trunk is opaque, a bush's front (which can look like an arc) has depth behind it
+_sum = np.add.reduce  # ndarray.sum without its Python wrapper (the same pairwise sum)
 
 
 @dataclass
@@ -212,14 +213,25 @@ def iter_ransac_hypotheses(xy: np.ndarray, band: float, r_lo: float, r_hi: float
         return
     ux, uy, r = ux[ok], uy[ok], r[ok]
     score = np.empty(len(r))
+    px, py = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
     step = max(64, 2 ** 18 // n)  # chunks of hypotheses bound the memory (≈ 2 MB per array)
     for s0 in range(0, len(r), step):
-        dx, dy = xy[None, :, 0] - ux[s0:s0 + step, None], xy[None, :, 1] - uy[s0:s0 + step, None]
-        dist = np.sqrt(dx * dx + dy * dy)
+        # in place: two (hypotheses × points) arrays instead of eight temporaries
+        dist = px[None, :] - ux[s0:s0 + step, None]
+        e = py[None, :] - uy[s0:s0 + step, None]
+        np.multiply(dist, dist, out=dist)
+        np.multiply(e, e, out=e)
+        dist += e
+        np.sqrt(dist, out=dist)
         rr = r[s0:s0 + step, None]
-        e = (dist - rr) / band
         inner = np.maximum(0.7 * rr - band, 0.5 * rr)
-        score[s0:s0 + step] = np.clip(1 - e * e, 0, None).sum(1) - 2 * (dist < inner).sum(1)
+        n_inside = np.count_nonzero(dist < inner, axis=1)
+        np.subtract(dist, rr, out=e)
+        e /= band
+        np.multiply(e, e, out=e)
+        np.subtract(1.0, e, out=e)
+        np.maximum(e, 0.0, out=e)  # the MSAC support 1 − (e/band)², 0 outside the band
+        score[s0:s0 + step] = np.add.reduce(e, axis=1) - 2 * n_inside
     n_out = 0
     taken: list[tuple[float, float, float]] = []
     order = np.argsort(-score)
@@ -257,9 +269,11 @@ def fast_median(a: np.ndarray) -> float:
     if n == 0:
         return float("nan")
     k = n // 2
+    q = a.copy()  # (what np.partition does, without its dispatch)
     if n % 2:
-        return float(np.partition(a, k)[k])
-    q = np.partition(a, (k - 1, k))
+        q.partition(k)
+        return float(q[k])
+    q.partition((k - 1, k))
     return 0.5 * float(q[k - 1] + q[k])
 
 
@@ -273,16 +287,19 @@ def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 
         return np.ones(n, bool)
     order = np.argsort(phi)
     a = phi[order]
-    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+    gaps = np.empty(n)
+    np.subtract(a[1:], a[:-1], out=gaps[:-1])
+    gaps[-1] = (a[0] + 2 * np.pi) - a[-1]
     cut = gaps > np.radians(min_gap_deg)
     keep = np.ones(n, bool)
     if not cut.any():
         return keep  # seen all round: no silhouette edges
     # unroll so that the sequence starts after the widest gap
     start = int(np.argmax(gaps)) + 1
-    roll = np.roll(np.arange(n), -start)
-    ang = np.unwrap(a[roll])
-    seg = np.r_[0, np.cumsum(cut[roll][:-1])]
+    roll = np.arange(start, start + n) % n
+    ang = _unwrap(a[roll])
+    seg = np.zeros(n, np.intp)
+    np.cumsum(cut[roll][:-1], out=seg[1:])
     nseg = int(seg[-1]) + 1
     lo = np.full(nseg, np.inf)
     hi = np.full(nseg, -np.inf)
@@ -292,6 +309,23 @@ def trim_arc_edges(phi: np.ndarray, fraction: float = 0.1, min_gap_deg: float = 
     edge = (ang < (lo + w)[seg]) | (ang > (hi - w)[seg])
     keep[order[roll][edge]] = False
     return keep
+
+
+def _unwrap(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap(p)`` (period 2π) with the same arithmetic, but computed only at the jumps
+    of at least π: its general code dominated ``trim_arc_edges`` on the short arcs."""
+    dd = p[1:] - p[:-1]
+    jump = np.flatnonzero(np.abs(dd) >= np.pi)
+    if not len(jump):
+        return p
+    d = dd[jump]
+    dmod = np.mod(d - (-np.pi), 2 * np.pi) + (-np.pi)
+    np.copyto(dmod, np.pi, where=(dmod == -np.pi) & (d > 0))
+    correct = np.zeros(len(dd))
+    correct[jump] = dmod - d
+    up = p.copy()
+    up[1:] = p[1:] + correct.cumsum()
+    return up
 
 
 def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float, k: float,
@@ -319,8 +353,8 @@ def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float
         d = np.maximum(da[inl], 1e-9)
         e = d - r
         ux, uy = dx / d, dy / d  # the Jacobian is −(ux, uy, 1): normal equations by sums
-        step = _solve3(float(ux @ ux), float(ux @ uy), float(ux.sum()), float(uy @ uy), float(uy.sum()),
-                       float(n_in), float(ux @ e), float(uy @ e), float(e.sum()))
+        step = _solve3(float(ux @ ux), float(ux @ uy), float(_sum(ux)), float(uy @ uy), float(_sum(uy)),
+                       float(n_in), float(ux @ e), float(uy @ e), float(_sum(e)))
         if step is None:
             return None
         cx, cy, r = cx + step[0], cy + step[1], abs(r + step[2])
@@ -344,7 +378,7 @@ def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float
         return None
     e = da[inl] - r
     arc = full | inl
-    return Circle(float(cx), float(cy), float(r), float(np.sqrt(np.mean(e ** 2))), int(n_in),
+    return Circle(float(cx), float(cy), float(r), math.sqrt(_sum(e * e) / len(e)), int(n_in),  # (= np.mean)
                   offsets_arc_deg(dxa[arc], dya[arc]))
 
 

@@ -431,20 +431,21 @@ def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Co
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
                   hag: np.ndarray | None = None, seed: int = 0,
                   progress: Callable[[int], None] | None = None, intensity: np.ndarray | None = None,
-                  source: np.ndarray | None = None) -> list[Tree]:
+                  source: np.ndarray | None = None, index: ColumnIndex | None = None) -> list[Tree]:
     """Trees from stem candidates: track (1), axis (2), DBH (3) per stem, duplicates (7),
     crowns and heights (4), crown base (5), volume (6).
 
     ``hag``: heights above ground of ``xyz`` when already known; ``progress(n)`` is called
     after each candidate; ``intensity`` and ``source`` (station number) per point, when the
-    cloud has them, let the DBH leave out weak returns at the stems' silhouettes. Raises NoTreesError when no candidate survives the measurement."""
+    cloud has them, let the DBH leave out weak returns at the stems' silhouettes; ``index``:
+    the cloud's ``ColumnIndex`` when already built (it is shared with ``label_points``). Raises NoTreesError when no candidate survives the measurement."""
     cfg = cfg or Config()
     m = cfg.measure
     xyz = np.asarray(xyz, float)
     if hag is None:
         hag = ground.height_above(xyz)
     rng = np.random.default_rng(seed)
-    index = ColumnIndex(xyz[:, :2])
+    index = index or ColumnIndex(xyz[:, :2])
     h_cloud = float(hag.max(initial=0.0))
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
@@ -541,14 +542,15 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     return trees
 
 
-def label_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], tolerance_m: float = 0.05) -> np.ndarray:
+def label_points(xyz: np.ndarray, hag: np.ndarray, trees: list[Tree], tolerance_m: float = 0.05,
+                 index: ColumnIndex | None = None) -> np.ndarray:
     """tree_id of every stem point (0 = none): points within the breast-height radius (1.3×
     below 1 m: butt swell) plus ``tolerance_m`` of the breast-height centre, widened by the lean (whose direction a Tree
     row does not keep), from the ground to the crown base (or the top)."""
     labels = np.zeros(len(xyz), np.uint32)
     if not trees or not len(xyz):
         return labels
-    index = ColumnIndex(xyz[:, :2])
+    index = index or ColumnIndex(xyz[:, :2])
     for t in trees:
         r_bh = t.dbh_cm / 200.0
         top = t.crown_base_m or t.height_m or 20.0
