@@ -209,10 +209,11 @@ def test_slope_breast_height_above_local_ground():
 
 
 def test_multiple_stems_sparse_and_dense():
-    """The same stand at 3 cm and 5 mm point spacing: auto sizes find all four stems."""
+    """The same stand at 3 cm and 5 mm point spacing: auto sizes find all four stems. (The stems
+    are seen to 5 m: a 50 cm "stem" seen only to 2.5 m is as stumpy as a stump.)"""
     for spacing in (0.03, 0.005):
         sc = Scene(seed=7, spacing=spacing)
-        truth = [sc.stem(x, y, d, 12.0, stations=FULL, noise=0.003, h_visible=2.5)
+        truth = [sc.stem(x, y, d, 12.0, stations=FULL, noise=0.003, h_visible=5.0)
                  for x, y, d in [(-3, -3, 12.0), (3, -2, 18.0), (-2, 3, 35.0), (2.5, 2.5, 50.0)]]
         trees = run(sc.cloud())
         assert len(trees) == 4, spacing
@@ -267,6 +268,21 @@ def test_only_shrubs_are_no_trees():
     for x, y in [(-2, -2), (2, 1), (0, 3)]:
         sc.shrub(x, y, radius=0.6, height=2.0, n=6000)
     with pytest.raises(NoTreesError, match="stem"):
+        run(sc.cloud())
+
+
+def test_stumps_are_not_trees():
+    """A stump (60 cm thick, 2 m high) is a trunk-shaped cylinder but not a tree; a tree
+    beside it is measured."""
+    sc = Scene(seed=13)
+    sc.stem(0.0, 0.0, 60.0, 2.0, stations=FULL, noise=0.003, h_visible=2.0)
+    sc.stem(3.0, 1.0, 25.0, 12.0, stations=FULL, noise=0.003, h_visible=6.0)
+    trees = run(sc.cloud())
+    assert len(trees) == 1
+    assert np.hypot(trees[0].x - 3.0, trees[0].y - 1.0) < 0.03
+    sc = Scene(seed=13)
+    sc.stem(0.0, 0.0, 60.0, 2.0, stations=FULL, noise=0.003, h_visible=2.0)
+    with pytest.raises(NoTreesError, match="times as tall as thick"):
         run(sc.cloud())
 
 

@@ -146,7 +146,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             where = Path(cloud.source).name if reg is None else f"registered cloud of {len(clouds)} stations"
             try:
                 with steps.step("Detecting stems"):
-                    candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed)
+                    candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed, workers=cfg.workers)
                 with steps.step("Measuring stems", total=len(candidates)) as advance:
                     index = ColumnIndex(xyz[:, :2])
                     trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance,

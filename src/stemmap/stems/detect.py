@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 from ..config import StemsConfig
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, offsets_arc_deg, residuals
+from ..parallel import map_items
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
@@ -524,31 +525,31 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
 
 
 def detect_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
-                 seed: int = 0) -> list[StemCandidate]:
+                 seed: int = 0, workers: int = 0) -> list[StemCandidate]:
     """Trunks in the detection slice: slice (1), spacing and voxels (2), vertical-surface
     filter (3), Euclidean clusters (4), stem-shaped RANSAC circles per cluster (5).
 
+    The clusters are fitted on ``workers`` processes (0: one per core; see :mod:`..parallel`).
     Raises NoTreesError with the reason when nothing stem-shaped is found.
     """
-    cands, stats = detect_stems_with_stats(xyz, hag, cfg, seed)
+    cands, stats = detect_stems_with_stats(xyz, hag, cfg, seed, workers)
     if not cands:
         raise NoTreesError(_no_trees_reason(stats, cfg or StemsConfig()))
     return cands
 
 
 def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
-                            seed: int = 0) -> tuple[list[StemCandidate], SliceStats]:
+                            seed: int = 0, workers: int = 0) -> tuple[list[StemCandidate], SliceStats]:
     """As ``detect_stems`` but never raises; also returns what the (breast-height) slice
     looked like. Stems hidden in that slice (a shrub or a neighbour in front of every
     station) are then looked for in the ``upper_slices`` (step 7)."""
     cfg = cfg or StemsConfig()
     if cfg.slice_high_m <= cfg.slice_low_m:
         raise NoTreesError(f"empty detection slice: slice_high_m {cfg.slice_high_m} ≤ slice_low_m {cfg.slice_low_m}")
-    rng = np.random.default_rng(seed)
-    found, stats = slice_stems(xyz, hag, cfg, rng)
-    for lo, hi in upper_slices(cfg):
+    found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers)
+    for k, (lo, hi) in enumerate(upper_slices(cfg), start=1):
         found += slice_stems(xyz, hag, cfg.model_copy(update={"slice_low_m": lo, "slice_high_m": hi}),
-                             rng, known=found)[0]
+                             (seed, k), known=found, workers=workers)[0]
     return reject_rough(found), stats
 
 
@@ -560,11 +561,32 @@ def upper_slices(cfg: StemsConfig, step_m: float = 1.0) -> list[tuple[float, flo
     return [(float(lo), float(lo + dz)) for lo in lows]
 
 
-def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, rng: np.random.Generator,
-                known: list[StemCandidate] | None = None) -> tuple[list[StemCandidate], SliceStats]:
+@dataclass
+class _ClusterWork:
+    """The inputs of step 5 for every cluster of a slice (inherited by the worker processes)."""
+    vox: np.ndarray
+    clusters: list[np.ndarray]  # member indices into vox
+    cfg: StemsConfig
+    spacing: float
+    min_points: int
+    everything: tuple
+    seed: tuple[int, int]
+
+
+def _cluster_stems(w: _ClusterWork, i: int) -> list[StemCandidate]:
+    """Step 5 for cluster i, with its own random stream."""
+    p = w.vox[w.clusters[i]]
+    rng = np.random.default_rng([*w.seed, i])
+    return stem_circles(p, p[:, 2], w.cfg, w.spacing, w.min_points, rng, w.everything)
+
+
+def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[int, int],
+                known: list[StemCandidate] | None = None, workers: int = 0) -> tuple[list[StemCandidate], SliceStats]:
     """Steps 1–5 in the slice ``cfg.slice_low_m``–``slice_high_m``. ``known``: stems found
     already (in a lower slice): their surroundings (radius + 0.5 m, room for a lean) are
-    left out, so that only stems hidden lower down are found here."""
+    left out, so that only stems hidden lower down are found here. ``seed``: (run seed,
+    slice number); every cluster draws from its own stream, so the result does not depend
+    on the number of ``workers``."""
     sel = breast_height_slice(hag, cfg)
     if known and len(sel):
         kxy = np.array([[c.x, c.y] for c in known])
@@ -588,18 +610,19 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, rng: np.rand
                        int(sizes.max()) if n_cl else 0)
     order = np.argsort(labels, kind="stable")
     starts = np.r_[0, np.cumsum(sizes)]
-    found: list[StemCandidate] = []
-    h_mid = 0.5 * (cfg.slice_low_m + cfg.slice_high_m)
+    clusters = []
     for lab in np.flatnonzero(sizes >= min_points):
-        members = order[starts[lab]:starts[lab + 1]]
-        p = vox[members]
-        ext = np.ptp(p[:, :2], axis=0).max()
-        if ext < 0.7 * cfg.min_dbh_cm / 200.0:  # narrower than the smallest stem's radius
+        p = vox[order[starts[lab]:starts[lab + 1]]]
+        if np.ptp(p[:, :2], axis=0).max() < 0.7 * cfg.min_dbh_cm / 200.0:  # narrower than the smallest stem's radius
             continue
         if np.ptp(p[:, 2]) < 0.5 * (cfg.slice_high_m - cfg.slice_low_m):  # a twig, not a trunk
             continue
-        for c in stem_circles(np.column_stack([p[:, :2], p[:, 2]]), p[:, 2], cfg,
-                              max(spacing_v, voxel), min_points, rng, everything):
+        clusters.append(order[starts[lab]:starts[lab + 1]])
+    state = _ClusterWork(vox, clusters, cfg, max(spacing_v, voxel), min_points, everything, seed)
+    found: list[StemCandidate] = []
+    h_mid = 0.5 * (cfg.slice_low_m + cfg.slice_high_m)
+    for stems in map_items(_cluster_stems, len(clusters), state, workers):
+        for c in stems:
             c.h_m = h_mid
             if not any(np.hypot(c.x - q.x, c.y - q.y) < c.radius_m + q.radius_m for q in found):
                 found.append(c)

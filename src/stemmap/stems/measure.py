@@ -25,7 +25,8 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
 6. ``stem_volume`` — Smalian sections through the measured diameters, extrapolated to the
    top with a fitted taper exponent.
 7. ``remove_duplicates`` — two candidates with overlapping circles at breast height are one
-   stem; the better one is kept.
+   stem; the better one is kept. Last, a "stem" less than ``MIN_SLENDERNESS`` times as tall as
+   thick is dropped (a stump, a boulder, a ring of foliage).
 """
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ from ..config import Config
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, fit_algebraic
 from ..inventory import Tree
+from ..parallel import map_items
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
 from .section import (OVAL_MIN_ARC_CLEAN_DEG, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
@@ -50,6 +52,7 @@ MIN_ARC_DEG = 60.0
 MISSES_TO_STOP = 3  # consecutive failed slices that end the tracking
 MIN_TRACK_M = 1.0  # a trunk is followed over at least this height; a shrub's arc is not, m
 ROUGH_FACTOR = 3.0  # a DBH fit residual beyond this × the plot's median residual is spoilt
+MIN_SLENDERNESS = 8.0  # height / DBH (m/m) of the stumpiest tree: below are stumps, boulders, rings of foliage
 COLUMN_REACH_M = 1.0  # points within r + this of the stem centre are the stem's column
 DBH_K_OUT = 2.0  # DBH fit: outward residuals beyond this many σ are rejected (mixed pixels)
 EDGE_TRIM = 0.1  # the final DBH fits leave out the outer 10 % of each visible arc (tangent edges)
@@ -428,6 +431,80 @@ def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Co
     sm.dbh = Circle(c.cx, c.cy, fit[0], c.rmse, c.n, max(c.arc_deg, fit[1]))
 
 
+@dataclass
+class _Shared:
+    """The inputs every stem's measurement reads (inherited by the worker processes)."""
+    xyz: np.ndarray
+    ground: object
+    candidates: list[StemCandidate]
+    cfg: Config
+    index: ColumnIndex
+    h_cloud: float
+    seed: int
+    intensity: np.ndarray | None
+    source: np.ndarray | None
+    measured: list[StemMeasurement] = field(default_factory=list)
+    taper: float | None = None
+    axes: list[StemAxis] = field(default_factory=list)
+    radii: np.ndarray | None = None
+    cand_all: np.ndarray | None = None  # the candidate axes of the columns' points
+    where: np.ndarray | None = None  # cloud index → row of cand_all
+    voxel: float = 0.05
+
+
+def _stem_of_candidate(st: _Shared, i: int):
+    """Steps 1–3b for candidate i: ("measured", StemMeasurement), ("hidden", (slices, axis,
+    column)) for a stem without a breast-height section, or None (not a trunk)."""
+    cfg, m, cand = st.cfg, st.cfg.measure, st.candidates[i]
+    rng = np.random.default_rng([st.seed, i])  # per stem: the same result on any number of workers
+    z0 = float(st.ground.z_at(np.array([[cand.x, cand.y]]))[0])
+    # the lowest height tracking and DBH look at (the lowest tracking slice): ground points
+    # below it are left out there (the crown base keeps the whole column: its voxel grid)
+    h_floor = LOWEST_SLICE_M - max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m)) - 1e-6
+    col = st.index.query(cand.x, cand.y, cand.radius_m + COLUMN_REACH_M)
+    p = st.xyz[col]
+    p = p[p[:, 2] - z0 >= h_floor]
+    h = p[:, 2] - z0
+    band = float(np.clip(1.5 * cand.spacing_m, 0.015, 0.04))
+    slices = track_stem(p, h, cand, cfg, band, rng, st.h_cloud)
+    axis = fit_axis(slices, z0, (LOWEST_SLICE_M, m.breast_height_m + 3.0))
+    if slices[-1].h - slices[0].h < MIN_TRACK_M:
+        return None  # an arc of a shrub or a sapling's crown, not a trunk
+    near_bh = [s.r for s in slices if abs(s.h - m.breast_height_m) <= 0.6]
+    c = None
+    if near_bh:
+        c, agreement = dbh_along_stem(p, axis, float(np.median(near_bh)), cfg, band, rng)
+    if c is None:
+        return "hidden", (slices, axis, col)
+    sm = _stem_at(c, axis, slices, agreement, col, st.ground, cfg)
+    if sm is None:
+        return None
+    sm.band = band
+    return "measured", sm
+
+
+def _crown_and_volume_of_stem(st: _Shared, t: int) -> tuple[float | None, float | None]:
+    """Steps 5–6 for measured stem t: (crown base, volume) from its own column points (those
+    nearer its axis than any other's)."""
+    sm = st.measured[t]
+    p = st.xyz[sm.column]
+    h = p[:, 2] - sm.axis.z0
+    owner, _ = _axis_distance(np.column_stack([p[:, :2], h]), st.axes, st.radii,
+                              cand=st.cand_all[st.where[sm.column]])
+    own = owner == t
+    base = crown_base(p[own], h[own], sm.axis, sm.slices, sm.height_m, st.cfg, st.voxel)
+    if base is not None and sm.height_m is not None:
+        base = min(base, sm.height_m)
+    return base, stem_volume(sm.slices, sm.dbh.r, sm.height_m, st.cfg, sm.axis.lean_deg)
+
+
+def _dbh_above_of_stem(st: _Shared, i: int) -> Circle:
+    """Step 3h for measured stem i: its breast-height circle with the radius from above."""
+    sm = st.measured[i]
+    dbh_above(sm, st.xyz, stem_taper(sm, st.taper, st.cfg), st.cfg, st.intensity, st.source)
+    return sm.dbh
+
+
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
                   hag: np.ndarray | None = None, seed: int = 0,
                   progress: Callable[[int], None] | None = None, intensity: np.ndarray | None = None,
@@ -444,39 +521,12 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     xyz = np.asarray(xyz, float)
     if hag is None:
         hag = ground.height_above(xyz)
-    rng = np.random.default_rng(seed)
     index = index or ColumnIndex(xyz[:, :2])
-    h_cloud = float(hag.max(initial=0.0))
+    state = _Shared(xyz, ground, candidates, cfg, index, float(hag.max(initial=0.0)), seed, intensity, source)
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
-    z0s = ground.z_at(np.array([[c.x, c.y] for c in candidates]).reshape(-1, 2))
-    # the lowest height tracking and DBH look at (the lowest tracking slice): ground points
-    # below it are left out there (the crown base keeps the whole column: its voxel grid)
-    h_floor = LOWEST_SLICE_M - max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m)) - 1e-6
-    for cand, z0 in zip(candidates, z0s):
-        if progress is not None:
-            progress(1)
-        col = index.query(cand.x, cand.y, cand.radius_m + COLUMN_REACH_M)
-        z0 = float(z0)
-        p = xyz[col]
-        p = p[p[:, 2] - z0 >= h_floor]
-        h = p[:, 2] - z0
-        band = float(np.clip(1.5 * cand.spacing_m, 0.015, 0.04))
-        slices = track_stem(p, h, cand, cfg, band, rng, h_cloud)
-        axis = fit_axis(slices, z0, (LOWEST_SLICE_M, m.breast_height_m + 3.0))
-        if slices[-1].h - slices[0].h < MIN_TRACK_M:
-            continue  # an arc of a shrub or a sapling's crown, not a trunk
-        near_bh = [s.r for s in slices if abs(s.h - m.breast_height_m) <= 0.6]
-        c = None
-        if near_bh:
-            c, agreement = dbh_along_stem(p, axis, float(np.median(near_bh)), cfg, band, rng)
-        if c is None:
-            hidden.append((slices, axis, col))
-            continue
-        sm = _stem_at(c, axis, slices, agreement, col, ground, cfg)
-        if sm is not None:
-            sm.band = band
-            measured.append(sm)
+    for kind, item in filter(None, map_items(_stem_of_candidate, len(candidates), state, cfg.workers, progress)):
+        (measured if kind == "measured" else hidden).append(item)
     taper = plot_taper(measured, cfg)
     # a breast-height fit far rougher than the plot's bark (a shrub or a neighbour's branch
     # across the slab) is replaced by the stem above it carried down along the taper
@@ -487,8 +537,9 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
             if c is not None:
                 measured.remove(sm)
                 hidden.append((sm.slices, sm.axis, sm.column))
-    for sm in measured:
-        dbh_above(sm, xyz, stem_taper(sm, taper, cfg), cfg, intensity, source)
+    state.measured, state.taper = measured, taper
+    for sm, c in zip(measured, map_items(_dbh_above_of_stem, len(measured), state, cfg.workers)):
+        sm.dbh = c
     for slices, axis, col in hidden:
         c = dbh_from_taper(slices, axis, 0.0 if taper is None else taper, cfg)
         if c is not None:
@@ -515,21 +566,21 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     where = np.zeros(len(xyz), np.int64)
     where[union] = np.arange(len(union))
     cand_all = axis_candidates(xyz[union, :2], axes)
+    state.measured, state.axes, state.radii = measured, axes, radii
+    state.cand_all, state.where = cand_all, where
+    state.voxel = max(0.05, 2.0 * candidates_spacing)
     for t, sm in enumerate(measured):
-        p = xyz[sm.column]
-        h = p[:, 2] - sm.axis.z0
-        owner, _ = _axis_distance(np.column_stack([p[:, :2], h]), axes, radii,
-                                  cand=cand_all[where[sm.column]])
         H = float(heights[t]) if np.isfinite(heights[t]) else None
         if H is not None and H < m.breast_height_m:
             H = None
         sm.height_m, sm.top_visible = H, (bool(visible[t]) if H is not None else None)
-        voxel = max(0.05, 2.0 * candidates_spacing)
-        own = owner == t
-        sm.crown_base_m = crown_base(p[own], h[own], sm.axis, sm.slices, H, cfg, voxel)
-        if sm.crown_base_m is not None and H is not None:
-            sm.crown_base_m = min(sm.crown_base_m, H)
-        sm.volume_m3 = stem_volume(sm.slices, sm.dbh.r, H, cfg, sm.axis.lean_deg)
+    for sm, (base, volume) in zip(measured, map_items(_crown_and_volume_of_stem, len(measured), state, cfg.workers)):
+        sm.crown_base_m, sm.volume_m3 = base, volume
+    # a stem is many times taller than thick; a ring of foliage, a stump or a boulder is not
+    measured = [sm for sm in measured if sm.height_m is None or sm.height_m >= MIN_SLENDERNESS * 2 * sm.dbh.r]
+    if not measured:
+        raise NoTreesError(f"{len(candidates)} stem candidate(s), but every one is less than "
+                           f"{MIN_SLENDERNESS:g} times as tall as thick (stumps, boulders or shrubs?)")
     order = sorted(range(len(measured)), key=lambda i: (measured[i].dbh.cy, measured[i].dbh.cx))
     for k, i in enumerate(order, start=1):
         sm = measured[i]

@@ -1,0 +1,57 @@
+"""Independent per-stem work on all cores of one machine.
+
+The stems of a plot are measured independently (each from its own column of points), so the
+work is split over a pool of forked processes that inherit the cloud without copying it
+(copy-on-write); only the small per-stem results travel back. Where ``fork`` is not
+available, or for a handful of items, the work runs in this process. (Areas larger than one
+machine's memory are tiled over Dask instead.)
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from typing import Any, Callable
+
+MIN_ITEMS = 24  # fewer items run in this process: starting the pool costs more than it saves
+
+_STATE: Any = None  # the shared inputs, inherited by the forked workers
+
+
+def cpu_count() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _call(args):
+    fn, i = args
+    return fn(_STATE, i)
+
+
+def map_items(fn: Callable[[Any, int], Any], n: int, state: Any, workers: int = 0,
+              progress: Callable[[int], None] | None = None) -> list:
+    """``[fn(state, i) for i in range(n)]`` on ``workers`` processes (0: one per core), in
+    order; ``progress(1)`` after each item. ``fn`` must be a module-level function."""
+    global _STATE
+    workers = cpu_count() if workers <= 0 else workers
+    workers = min(workers, max(1, n // 8))
+    _STATE = state
+    try:
+        if workers <= 1 or n < MIN_ITEMS or "fork" not in mp.get_all_start_methods():
+            out = []
+            for i in range(n):
+                out.append(fn(state, i))
+                if progress is not None:
+                    progress(1)
+            return out
+        with mp.get_context("fork").Pool(workers) as pool:
+            out = []
+            for r in pool.imap(_call, [(fn, i) for i in range(n)], chunksize=max(1, n // (8 * workers))):
+                out.append(r)
+                if progress is not None:
+                    progress(1)
+            return out
+    finally:
+        _STATE = None
