@@ -469,8 +469,8 @@ def test_section_ovality_recovers_the_area_equivalent_dbh():
     xy += rng.normal(0, 0.003, xy.shape)
     p = np.column_stack([xy, h])
     axis = StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 20.0)
-    r, arc = dbh_from_section(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
-    assert arc >= 240
-    assert abs(200 * r - 200 * r_eq) <= 0.3
-    _, _, circles, offsets, _ = section_circles(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
-    assert abs(200 * np.median(circles[:, 2] - taper * offsets) - 200 * r_eq) > 1.0
+    fit = dbh_from_section(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
+    assert fit.arc_deg >= 240 and fit.n_points > 30000 and fit.rmse < 0.006
+    assert abs(200 * fit.r - 200 * r_eq) <= 0.3
+    sl = section_circles(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
+    assert abs(200 * np.median(sl.circles[:, 2] - taper * sl.offsets) - 200 * r_eq) > 1.0

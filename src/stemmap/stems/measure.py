@@ -428,7 +428,7 @@ def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Co
         blend_with_taper(sm, taper, cfg)
         return
     c = sm.dbh
-    sm.dbh = Circle(c.cx, c.cy, fit[0], c.rmse, c.n, max(c.arc_deg, fit[1]))
+    sm.dbh = Circle(c.cx, c.cy, fit.r, fit.rmse, fit.n_points, max(c.arc_deg, fit.arc_deg))
 
 
 @dataclass

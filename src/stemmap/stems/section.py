@@ -28,6 +28,9 @@ less energy than the same station's returns from the face of the stem.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import NamedTuple
+
 import numpy as np
 
 from .axis import StemAxis, axis_frame
@@ -61,18 +64,33 @@ def strong_returns(intensity: np.ndarray | None, source: np.ndarray | None,
     return keep
 
 
-def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                    k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 1: circles of the perpendicular slabs above breast height.
+@dataclass
+class Slabs:
+    """The circles of the section's slabs (step 1), in the axis frame at breast height."""
+    uv: np.ndarray  # (N, 2) the points
+    sid: np.ndarray  # (N,) the slab of each point (-1: none)
+    circles: np.ndarray  # (m, 3) cx, cy, r
+    offsets: np.ndarray  # (m,) the slabs' heights above breast height, m
+    arcs: np.ndarray  # (m,) the circles' arcs, degrees
+    n: np.ndarray  # (m,) their inliers
+    rmse: np.ndarray  # (m,) their residuals, m
 
-    Returns (uv of the points in the axis frame at breast height, slab index per point (-1:
-    none), circles (m, 3) as cx, cy, r in that frame, slab offsets above breast height (m),
-    the circles' arcs (degrees))."""
+
+class SectionFit(NamedTuple):
+    r: float  # breast-height radius, m
+    arc_deg: float  # median arc of the slabs
+    n_points: int  # inliers of all slabs
+    rmse: float  # residual of the slab circles, m
+
+
+def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
+                    k: float) -> Slabs:
+    """Step 1: circles of the perpendicular slabs above breast height."""
     s, uv, _, _ = axis_frame(p, axis, hb)
     offsets = np.arange(SECTION_M[0], SECTION_M[1] + 1e-9, SLICE_STEP_M)
     slab = np.floor((s - offsets[0]) / SLICE_STEP_M + 0.5).astype(np.int64)
     slab[(slab < 0) | (slab >= len(offsets))] = -1
-    circles, used, arcs, sid = [], [], [], np.full(len(p), -1)
+    fits, used, sid = [], [], np.full(len(p), -1)
     for j in np.unique(slab[slab >= 0]):
         m = np.flatnonzero(slab == j)
         if len(m) < 8:
@@ -81,11 +99,12 @@ def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb
         c = refine_circle(uv[m], (0.0, 0.0, r0), 2 * band, k, k_out=K_OUT)
         if c is None or abs(c.r - r0) > MAX_STRAY * r0:
             continue
-        sid[m] = len(circles)
-        circles.append((c.cx, c.cy, c.r))
+        sid[m] = len(fits)
+        fits.append(c)
         used.append(offsets[j])
-        arcs.append(c.arc_deg)
-    return uv, sid, np.array(circles).reshape(-1, 3), np.array(used), np.array(arcs)
+    return Slabs(uv, sid, np.array([(c.cx, c.cy, c.r) for c in fits]).reshape(-1, 3), np.array(used),
+                 np.array([c.arc_deg for c in fits]), np.array([c.n for c in fits], int),
+                 np.array([c.rmse for c in fits]))
 
 
 def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, band: float, k: float,
@@ -148,16 +167,18 @@ def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, ban
 
 
 def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> tuple[float, float] | None:
-    """Step 3: the breast-height radius from the section above it and the slabs' arc
-    coverage (degrees, the slabs' median); None with fewer than ``MIN_SLABS`` slabs."""
-    uv, sid, circles, offsets, arcs = section_circles(p, axis, r_bh, taper, hb, band, k)
-    if len(circles) < MIN_SLABS:
+                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
+    """Step 3: the breast-height radius from the section above it; None with fewer than
+    ``MIN_SLABS`` slabs."""
+    sl = section_circles(p, axis, r_bh, taper, hb, band, k)
+    if len(sl.circles) < MIN_SLABS:
         return None
-    use = sid >= 0
-    arc = float(np.median(arcs))
+    circles = sl.circles
+    arc = float(np.median(sl.arcs))
     if arc >= min_oval_arc_deg:
-        fit = fit_common_ovality(uv[use], sid[use], circles, band, k)
+        use = sl.sid >= 0
+        fit = fit_common_ovality(sl.uv[use], sl.sid[use], circles, band, k)
         if fit is not None and np.all(np.abs(fit[0][:, 2] - circles[:, 2]) <= MAX_STRAY * circles[:, 2]):
             circles = fit[0]
-    return float(np.median(circles[:, 2] - taper * offsets)), arc
+    return SectionFit(float(np.median(circles[:, 2] - taper * sl.offsets)), arc, int(sl.n.sum()),
+                      float(np.sqrt(np.mean(sl.rmse ** 2))))
