@@ -180,7 +180,8 @@ def merge_stations(sim_dir: Path, merged: Path) -> int:
     clouds = [read_cloud(sim_dir / r["file"]) for r in rows]
     poses = [np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)]) for r in rows]
     cloud = merge(clouds, Registration(poses, [r["file"] for r in rows], []))
-    cloud.attrs = {}
+    # as a registered export keeps them: the intensity and the station of every point
+    cloud.attrs = {k: v for k, v in cloud.attrs.items() if k in ("intensity", "point_source_id")}
     write_cloud(merged, cloud)
     return len(cloud)
 
