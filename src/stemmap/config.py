@@ -80,7 +80,7 @@ class Config(_Section):
     registration: RegisterConfig = RegisterConfig()
     output: OutputConfig = OutputConfig()
     seed: int = Field(0, description="random seed for RANSAC and ICP restarts")
-    workers: int = Field(0, ge=0, description="processes for the per-stem measurement (0: one per CPU core, 1: no pool)")
+    workers: int = Field(0, ge=0, description="processes for stem detection and measurement (0: one per CPU core, 1: this process only)")
 
 
 def load_config(path: str | Path | None) -> Config:
