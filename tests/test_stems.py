@@ -474,3 +474,27 @@ def test_section_ovality_recovers_the_area_equivalent_dbh():
     assert abs(200 * fit.r - 200 * r_eq) <= 0.3
     sl = section_circles(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
     assert abs(200 * np.median(sl.circles[:, 2] - taper * sl.offsets) - 200 * r_eq) > 1.0
+
+
+def test_map_items_same_result_serial_and_pooled():
+    """The per-item pool returns the items in order, the same as a loop, and runs in this
+    process where it may not fork (a daemonic worker)."""
+    import multiprocessing as mp
+
+    from stemmap.parallel import map_items
+
+    state = np.arange(100.0)
+    serial = map_items(_square_item, 100, state, workers=1)
+    pooled = map_items(_square_item, 100, state, workers=2)
+    assert serial == pooled == [float(v * v) for v in state]
+    with mp.get_context("fork").Pool(1) as pool:  # its worker is daemonic
+        assert pool.apply(_map_in_worker) == serial
+
+
+def _square_item(state, i):
+    return float(state[i] ** 2)
+
+
+def _map_in_worker():
+    from stemmap.parallel import map_items
+    return map_items(_square_item, 100, np.arange(100.0), workers=2)

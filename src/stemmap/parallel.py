@@ -3,7 +3,8 @@
 The stems of a plot are measured independently (each from its own column of points), so the
 work is split over a pool of forked processes that inherit the cloud without copying it
 (copy-on-write); only the small per-stem results travel back. Where ``fork`` is not
-available, or for a handful of items, the work runs in this process. (Areas larger than one
+available, for a handful of items, or inside a daemonic worker process (a pool's or Dask's),
+the work runs in this process. (Areas larger than one
 machine's memory are tiled over Dask instead.)
 """
 from __future__ import annotations
@@ -39,7 +40,8 @@ def map_items(fn: Callable[[Any, int], Any], n: int, state: Any, workers: int = 
     workers = min(workers, max(1, n // 8))
     _STATE = state
     try:
-        if workers <= 1 or n < MIN_ITEMS or "fork" not in mp.get_all_start_methods():
+        if (workers <= 1 or n < MIN_ITEMS or "fork" not in mp.get_all_start_methods()
+                or mp.current_process().daemon):  # a pool's (e.g. Dask's) worker may not fork one
             out = []
             for i in range(n):
                 out.append(fn(state, i))
