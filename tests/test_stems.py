@@ -498,3 +498,17 @@ def _square_item(state, i):
 def _map_in_worker():
     from stemmap.parallel import map_items
     return map_items(_square_item, 100, np.arange(100.0), workers=2)
+
+
+def test_section_starts_from_the_clean_stem_above_a_shrub():
+    """A shrub wrapping the stem foot spoils the breast-height circle and the tracked slices
+    below 1.8 m; the section's start radius comes from the tracked slices above them."""
+    from stemmap.geometry.circle import Circle
+    from stemmap.stems.axis import StemAxis, StemSlice
+    from stemmap.stems.measure import StemMeasurement, section_start
+
+    taper = -0.004
+    slices = [StemSlice(h, 0.0, 0.0, 0.33 if h < 1.8 else 0.15 + taper * (h - 1.3), 0.005, 200.0, 100)
+              for h in np.arange(0.3, 6.0, 0.25)]
+    sm = StemMeasurement(StemAxis(0, 0, 0, 0, 0, 6), Circle(0, 0, 0.30, 0.03, 200, 300.0), slices, 5.0)
+    assert abs(section_start(sm, taper, 1.3) - 0.15) < 0.002

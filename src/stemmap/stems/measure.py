@@ -11,7 +11,7 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
    branches and shrubs), then the robust circle fit (algebraic start, geometric least squares,
    rejection beyond ``outlier_sigma`` σ, which drops mixed pixels and footprint blooming);
    ``dbh_along_stem`` fits five such slabs around breast height (a Theil–Sen line), and
-   ``dbh_above`` refines the radius from the section above it (:mod:`.section`: many slabs
+   ``section_dbh`` refines the radius from the section above it (:mod:`.section`: many slabs
    carried down along the taper, weak silhouette returns left out, a common ovality where
    the arcs allow it).
 4. ``assign_crowns`` (:mod:`.crown`) — every point above breast height goes to the nearest
@@ -390,7 +390,7 @@ def stem_taper(sm: StemMeasurement, taper: float | None, cfg: Config) -> float |
 
 def blend_with_taper(sm: StemMeasurement, taper: float, cfg: Config, span: tuple[float, float] = (0.5, 2.5),
                      tolerance: float = 0.1) -> None:
-    """Step 3h (fallback when the section gives no DBH): a second DBH from the tracked radii
+    """Step 3i (when the section gives no DBH): a second DBH from the tracked radii
     ``span`` m above breast height carried down along ``taper``, averaged with the breast-height
     one when they agree within ``tolerance`` (relative); when they do not, the breast-height
     section was spoilt and the one from above is kept."""
@@ -404,31 +404,41 @@ def blend_with_taper(sm: StemMeasurement, taper: float, cfg: Config, span: tuple
     sm.dbh = Circle(c.cx, c.cy, r, c.rmse, c.n, c.arc_deg)
 
 
-def dbh_above(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
-              intensity: np.ndarray | None = None, source: np.ndarray | None = None) -> None:
-    """Step 3h: the DBH from the section above breast height (:mod:`.section`: many slabs,
-    a common ovality where the arcs allow it; weak returns at the silhouettes left out when
-    the cloud has intensities), else ``blend_with_taper``; the breast-height DBH stays when
-    the taper that carries radii down to it is unknown."""
+def section_start(sm: StemMeasurement, taper: float, hb: float) -> float:
+    """The breast-height radius the section's slabs start from: the stem's tracked slices in
+    the section carried down along the taper (a shrub wrapping the foot spoils the
+    breast-height circle, not these), else the breast-height circle's."""
+    r = [q.r - taper * (q.h - hb) for q in sm.slices if SECTION_M[0] <= q.h - hb <= SECTION_M[1]]
+    return float(np.median(r)) if len(r) >= 3 else sm.dbh.r
+
+
+def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
+                intensity: np.ndarray | None = None, source: np.ndarray | None = None,
+                rough: bool = False) -> Circle | None:
+    """Step 3h: the breast-height circle with the radius from the section above it
+    (:mod:`.section`: many slabs, a common ovality where the arcs allow it; weak returns at
+    the silhouettes left out when the cloud has intensities), started from the breast-height
+    radius or, for a ``rough`` breast-height fit, from ``section_start``; None when the taper
+    that carries the radii down is unknown or the section gives no DBH."""
     if taper is None:
-        return
+        return None
     m = cfg.measure
     hb = m.breast_height_m
+    r0 = section_start(sm, taper, hb) if rough else sm.dbh.r
     h = xyz[sm.column, 2] - sm.axis.z0
     lo, hi = hb + SECTION_M[0] - SLICE_STEP_M, hb + SECTION_M[1] + SLICE_STEP_M
     col = sm.column[(h >= lo) & (h <= hi)]
     d = np.hypot(*(xyz[col, :2] - sm.axis.xy(xyz[col, 2] - sm.axis.z0)).T)
-    col = col[d <= 1.4 * sm.dbh.r + 0.05]  # the stem's section, not the branches around it
+    col = col[d <= 1.4 * r0 + 0.05]  # the stem's section, not the branches around it
     strong = strong_returns(None if intensity is None else intensity[col],
                             None if source is None else source[col])
     p = xyz[col] if strong is None else xyz[col[strong]]
-    fit = dbh_from_section(p, sm.axis, sm.dbh.r, taper, hb, sm.band, m.outlier_sigma,
+    fit = dbh_from_section(p, sm.axis, r0, taper, hb, sm.band, m.outlier_sigma,
                            OVAL_MIN_ARC_DEG if strong is None else OVAL_MIN_ARC_CLEAN_DEG)
     if fit is None:
-        blend_with_taper(sm, taper, cfg)
-        return
+        return None
     c = sm.dbh
-    sm.dbh = Circle(c.cx, c.cy, fit.r, fit.rmse, fit.n_points, max(c.arc_deg, fit.arc_deg))
+    return Circle(c.cx, c.cy, fit.r, fit.rmse, fit.n_points, max(c.arc_deg, fit.arc_deg))
 
 
 @dataclass
@@ -445,6 +455,7 @@ class _Shared:
     source: np.ndarray | None
     measured: list[StemMeasurement] = field(default_factory=list)
     taper: float | None = None
+    rough: float = np.inf  # a breast-height fit residual beyond this is spoilt, m
     axes: list[StemAxis] = field(default_factory=list)
     radii: np.ndarray | None = None
     cand_all: np.ndarray | None = None  # the candidate axes of the columns' points
@@ -498,11 +509,11 @@ def _crown_and_volume_of_stem(st: _Shared, t: int) -> tuple[float | None, float 
     return base, stem_volume(sm.slices, sm.dbh.r, sm.height_m, st.cfg, sm.axis.lean_deg)
 
 
-def _dbh_above_of_stem(st: _Shared, i: int) -> Circle:
-    """Step 3h for measured stem i: its breast-height circle with the radius from above."""
+def _section_of_stem(st: _Shared, i: int) -> Circle | None:
+    """Step 3h for measured stem i (``section_dbh``)."""
     sm = st.measured[i]
-    dbh_above(sm, st.xyz, stem_taper(sm, st.taper, st.cfg), st.cfg, st.intensity, st.source)
-    return sm.dbh
+    return section_dbh(sm, st.xyz, stem_taper(sm, st.taper, st.cfg), st.cfg, st.intensity, st.source,
+                       rough=sm.dbh.rmse > st.rough)
 
 
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
@@ -528,18 +539,25 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     for kind, item in filter(None, map_items(_stem_of_candidate, len(candidates), state, cfg.workers, progress)):
         (measured if kind == "measured" else hidden).append(item)
     taper = plot_taper(measured, cfg)
-    # a breast-height fit far rougher than the plot's bark (a shrub or a neighbour's branch
-    # across the slab) is replaced by the stem above it carried down along the taper
+    # a breast-height fit far rougher than the plot's bark: a shrub or a neighbour's branch
+    # across the slab
     noise = float(np.median([sm.dbh.rmse for sm in measured])) if measured else np.inf
-    for sm in list(measured):
-        if sm.dbh.rmse > ROUGH_FACTOR * noise:
-            c = dbh_from_taper(sm.slices, sm.axis, 0.0 if taper is None else taper, cfg)
-            if c is not None:
-                measured.remove(sm)
-                hidden.append((sm.slices, sm.axis, sm.column))
-    state.measured, state.taper = measured, taper
-    for sm, c in zip(measured, map_items(_dbh_above_of_stem, len(measured), state, cfg.workers)):
-        sm.dbh = c
+    state.measured, state.taper, state.rough = measured, taper, ROUGH_FACTOR * noise
+    above = map_items(_section_of_stem, len(measured), state, cfg.workers)
+    # without a section: a rough breast-height fit is replaced by the stem above it carried
+    # down along the taper; a smooth one is blended with it
+    kept = []
+    for sm, c in zip(measured, above):
+        t = stem_taper(sm, taper, cfg)
+        if c is not None:
+            sm.dbh = c
+        elif sm.dbh.rmse > state.rough and dbh_from_taper(sm.slices, sm.axis, t or 0.0, cfg):
+            hidden.append((sm.slices, sm.axis, sm.column))
+            continue
+        elif t is not None:
+            blend_with_taper(sm, t, cfg)
+        kept.append(sm)
+    measured = kept
     for slices, axis, col in hidden:
         c = dbh_from_taper(slices, axis, 0.0 if taper is None else taper, cfg)
         if c is not None:
