@@ -551,7 +551,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
         t = stem_taper(sm, taper, cfg)
         if c is not None:
             sm.dbh = c
-        elif sm.dbh.rmse > state.rough and dbh_from_taper(sm.slices, sm.axis, t or 0.0, cfg):
+        elif sm.dbh.rmse > state.rough and dbh_from_taper(sm.slices, sm.axis, t or 0.0, cfg) is not None:
             hidden.append((sm.slices, sm.axis, sm.column))
             continue
         elif t is not None:
