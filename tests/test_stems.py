@@ -512,3 +512,19 @@ def test_section_starts_from_the_clean_stem_above_a_shrub():
               for h in np.arange(0.3, 6.0, 0.25)]
     sm = StemMeasurement(StemAxis(0, 0, 0, 0, 0, 6), Circle(0, 0, 0.30, 0.03, 200, 300.0), slices, 5.0)
     assert abs(section_start(sm, taper, 1.3) - 0.15) < 0.002
+
+
+def test_strong_returns_leave_out_the_weak_edges_per_station():
+    from stemmap.stems.section import strong_returns
+
+    rng = np.random.default_rng(3)
+    # two stations with different intensity levels (range): each one's weak edge returns go
+    face = np.r_[rng.normal(1000, 50, 90), rng.normal(300, 15, 90)]
+    edge = np.r_[rng.normal(300, 30, 10), rng.normal(90, 10, 10)]
+    inten = np.r_[face[:90], edge[:10], face[90:], edge[10:]]
+    source = np.r_[np.full(100, 1), np.full(100, 2)]
+    keep = strong_returns(inten, source)
+    assert keep[:90].all() and not keep[90:100].any() and keep[100:190].all() and not keep[190:].any()
+    assert strong_returns(np.zeros(50), None) is None  # a cloud without intensities
+    # whatever the scaling, at most half of a station's returns go (the rule is relative to its median)
+    assert strong_returns(rng.lognormal(0, 2, 1000), None).mean() >= 0.5

@@ -50,8 +50,9 @@ WEAK_RETURN = 0.5  # returns below this fraction of the station's median intensi
 def strong_returns(intensity: np.ndarray | None, source: np.ndarray | None,
                    fraction: float = WEAK_RETURN) -> np.ndarray | None:
     """Mask of the returns with an intensity of at least ``fraction`` of the median of the
-    same station's (``source``) returns; None without intensities (or when they are all
-    equal: a cloud that carries none)."""
+    same station's (``source``) returns (so never more than half of them go, whatever the
+    sensor's scaling); None without intensities (or when they are all equal: a cloud that
+    carries none)."""
     if intensity is None or len(intensity) == 0 or np.ptp(intensity) == 0:
         return None
     inten = np.asarray(intensity, float)
