@@ -359,20 +359,23 @@ def plot_taper(measured: list[StemMeasurement], cfg: Config, span_m: float = 4.0
     return float(np.clip(np.median(slopes), -0.03, 0.0)) if len(slopes) >= 3 else None
 
 
+def carried_down(slices: list[StemSlice], taper: float, hb: float) -> float:
+    """The median radius of tracked ``slices`` carried down to breast height ``hb`` along
+    ``taper`` (dr/dh)."""
+    return float(np.median([q.r - taper * (q.h - hb) for q in slices]))
+
+
 def dbh_from_taper(slices: list[StemSlice], axis: StemAxis, taper: float, cfg: Config,
                    min_length_m: float = 1.5, span_m: float = 2.0) -> Circle | None:
     """Step 3d: the breast-height circle of a stem hidden there (a shrub or a neighbour in
     front of it from every station): the radius of its lowest ``span_m`` of tracked slices
-    (Theil–Sen line with the plot taper as slope) carried down to breast height along the
-    plot taper, the centre on the axis. None when the stem was followed over less than
+    carried down to breast height along ``taper``, the centre on the axis. None when the stem was followed over less than
     ``min_length_m`` (too little to tell a trunk from a branch)."""
     if len(slices) < 5 or slices[-1].h - slices[0].h < min_length_m:
         return None
     hb = cfg.measure.breast_height_m
     low = [q for q in slices if q.h <= slices[0].h + span_m]
-    H = np.array([q.h for q in low])
-    R = np.array([q.r for q in low])
-    r_bh = float(np.median(R - taper * (H - hb)))
+    r_bh = carried_down(low, taper, hb)
     x, y = axis.xy(hb)
     return Circle(float(x), float(y), r_bh, float(np.median([q.rmse for q in low])),
                   int(sum(q.n for q in low)), float(max(q.arc_deg for q in low)))
@@ -398,7 +401,7 @@ def blend_with_taper(sm: StemMeasurement, taper: float, cfg: Config, span: tuple
     up = [q for q in sm.slices if span[0] <= q.h - hb <= span[1]]
     if len(up) < 4:
         return
-    r_up = float(np.median([q.r - taper * (q.h - hb) for q in up]))
+    r_up = carried_down(up, taper, hb)
     r = 0.5 * (sm.dbh.r + r_up) if abs(sm.dbh.r - r_up) <= tolerance * r_up else r_up
     c = sm.dbh
     sm.dbh = Circle(c.cx, c.cy, r, c.rmse, c.n, c.arc_deg)
@@ -408,8 +411,8 @@ def section_start(sm: StemMeasurement, taper: float, hb: float) -> float:
     """The breast-height radius the section's slabs start from: the stem's tracked slices in
     the section carried down along the taper (a shrub wrapping the foot spoils the
     breast-height circle, not these), else the breast-height circle's."""
-    r = [q.r - taper * (q.h - hb) for q in sm.slices if SECTION_M[0] <= q.h - hb <= SECTION_M[1]]
-    return float(np.median(r)) if len(r) >= 3 else sm.dbh.r
+    inside = [q for q in sm.slices if SECTION_M[0] <= q.h - hb <= SECTION_M[1]]
+    return carried_down(inside, taper, hb) if len(inside) >= 3 else sm.dbh.r
 
 
 def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
@@ -449,6 +452,7 @@ class _Shared:
     candidates: list[StemCandidate]
     cfg: Config
     index: ColumnIndex
+    z0: np.ndarray  # the ground height at every candidate
     h_cloud: float
     seed: int
     intensity: np.ndarray | None
@@ -468,7 +472,7 @@ def _stem_of_candidate(st: _Shared, i: int):
     column)) for a stem without a breast-height section, or None (not a trunk)."""
     cfg, m, cand = st.cfg, st.cfg.measure, st.candidates[i]
     rng = np.random.default_rng([st.seed, i])  # per stem: the same result on any number of workers
-    z0 = float(st.ground.z_at(np.array([[cand.x, cand.y]]))[0])
+    z0 = float(st.z0[i])
     # the lowest height tracking and DBH look at (the lowest tracking slice): ground points
     # below it are left out there (the crown base keeps the whole column: its voxel grid)
     h_floor = LOWEST_SLICE_M - max(0.05, 0.5 * min(m.track_step_m, 2 * m.dbh_slice_m)) - 1e-6
@@ -533,7 +537,8 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     if hag is None:
         hag = ground.height_above(xyz)
     index = index or ColumnIndex(xyz[:, :2])
-    state = _Shared(xyz, ground, candidates, cfg, index, float(hag.max(initial=0.0)), seed, intensity, source)
+    z0 = ground.z_at(np.array([[c.x, c.y] for c in candidates]).reshape(-1, 2))
+    state = _Shared(xyz, ground, candidates, cfg, index, z0, float(hag.max(initial=0.0)), seed, intensity, source)
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
     for kind, item in filter(None, map_items(_stem_of_candidate, len(candidates), state, cfg.workers, progress)):
