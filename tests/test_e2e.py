@@ -67,12 +67,17 @@ def test_slope_plot_inventory_meets_targets(tmp_path, seed, plot):
     s = ev.get("summary", ev)
     assert s["detection_rate"] >= 0.98
     assert s["commission_rate"] <= 0.02
-    # the target is 1.0 cm; measured 1.02 cm (bias −0.14) on this seed (benchmarks/RESULTS.md)
-    assert s["dbh_rmse_cm"] <= 1.12 and abs(s["dbh_bias_cm"]) <= 0.3
+    # the target; measured 0.95 cm (bias −0.14) on this seed (benchmarks/RESULTS.md)
+    assert s["dbh_rmse_cm"] <= 1.0 and abs(s["dbh_bias_cm"]) <= 0.3
     assert s["crown_base_rmse_m"] <= 0.3  # measured 0.10
     assert s["height_top_visible_rmse_m"] <= 1.0
     for f in ("trees.csv", "summary.json", "cloud.laz", "report.html", "stations.csv"):
         assert (out / f).exists()
+    import laspy
+
+    las = laspy.read(out / "cloud.laz")  # every point keeps its station and intensity
+    assert set(np.unique(las.point_source_id)) == set(range(1, len(stations) + 1))
+    assert np.asarray(las.intensity).any() and np.asarray(las.tree_id).max() > 0
 
 
 @pytest.mark.slow

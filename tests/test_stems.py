@@ -476,6 +476,24 @@ def test_section_ovality_recovers_the_area_equivalent_dbh():
     assert abs(200 * np.median(sl.circles[:, 2] - taper * sl.offsets) - 200 * r_eq) > 1.0
 
 
+def test_section_ovality_prior_keeps_a_narrow_arc_round():
+    """A round stem seen over 100° only: the joint fit with the common harmonic (made on any
+    arc once weak returns are out) stays within 5 mm of the true DBH instead of inventing an
+    ovality the arc cannot show."""
+    from stemmap.stems.axis import StemAxis
+    from stemmap.stems.section import dbh_from_section
+
+    rng = np.random.default_rng(5)
+    r, taper = 0.15, -0.008
+    h = rng.uniform(1.3, 4.0, 6000)
+    phi = rng.uniform(np.radians(40), np.radians(140), len(h))
+    rad = r + taper * (h - 1.3) + rng.normal(0, 0.004, len(h))
+    p = np.column_stack([rad * np.cos(phi), rad * np.sin(phi), h])
+    fit = dbh_from_section(p, StemAxis(0.0, 0.0, 0.0, 0.0, 0.0, 20.0), 0.155, taper, 1.3, 0.02, 2.5, 0.0)
+    assert 80 <= fit.arc_deg <= 110
+    assert abs(200 * fit.r - 200 * r) <= 0.5
+
+
 def test_map_items_same_result_serial_and_pooled():
     """The per-item pool returns the items in order, the same as a loop, and runs in this
     process where it may not fork (a daemonic worker)."""

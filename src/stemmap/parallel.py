@@ -4,16 +4,20 @@ The stems of a plot are measured independently (each from its own column of poin
 work is split over a pool of forked processes that inherit the cloud without copying it
 (copy-on-write); only the small per-stem results travel back. Where ``fork`` is not
 available, for a handful of items, or inside a daemonic worker process (a pool's or Dask's),
-the work runs in this process. (Areas larger than one
-machine's memory are tiled over Dask instead.)
+the work runs in this process. (Areas larger than one machine's memory are tiled over Dask
+instead.) Whole-cloud steps release the GIL in numpy's and scipy's loops: a ``Background``
+thread does independent work beside them (the column index while the ground is fitted, the
+compression of cloud.laz while the other outputs are written); it is always joined before
+a pool forks.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
 from typing import Any, Callable
 
-MIN_ITEMS = 24  # fewer items run in this process: starting the pool costs more than it saves
+MIN_ITEMS = 8  # fewer items run in this process: starting the pool costs more than it saves
 
 _STATE: Any = None  # the shared inputs, inherited by the forked workers
 
@@ -37,7 +41,7 @@ def map_items(fn: Callable[[Any, int], Any], n: int, state: Any, workers: int = 
     order; ``progress(1)`` after each item. ``fn`` must be a module-level function."""
     global _STATE
     workers = cpu_count() if workers <= 0 else workers
-    workers = min(workers, max(1, n // 8))
+    workers = min(workers, max(1, n // 4))
     _STATE = state
     try:
         if (workers <= 1 or n < MIN_ITEMS or "fork" not in mp.get_all_start_methods()
@@ -57,3 +61,28 @@ def map_items(fn: Callable[[Any, int], Any], n: int, state: Any, workers: int = 
             return out
     finally:
         _STATE = None
+
+
+class Background:
+    """``fn(*args)`` computed in a thread while the caller goes on; ``result()`` waits for it
+    and re-raises its error. (numpy's and scipy's loops release the GIL, so on two cores the
+    two run side by side.)"""
+
+    def __init__(self, fn: Callable[..., Any], *args):
+        self._out: Any = None
+        self._err: BaseException | None = None
+
+        def run():
+            try:
+                self._out = fn(*args)
+            except BaseException as exc:  # handed to result()
+                self._err = exc
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out

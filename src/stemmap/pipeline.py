@@ -19,6 +19,7 @@ from .errors import NoTreesError, StemmapError
 from .inventory import Tree, diameter_classes, plot_figures, write_trees_csv
 from .io import read_cloud, write_cloud
 from .io.atomic import OutputDir, write_text
+from .parallel import Background
 from .progress import Steps
 from .terrain import fit_ground
 
@@ -123,10 +124,11 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
               plot: Plot | None = None, reference: Path | None = None, write_report: bool = True) -> Result:
     """The whole inventory of one plot: stations → registered cloud → trees and outputs."""
     from .stems.detect import detect_stems
-    from .stems.measure import ColumnIndex, label_points, measure_stems
+    from .stems.measure import label_points, measure_stems
 
     t0 = time.time()
     outdir = OutputDir(out, force)
+    cloud_job = None  # cloud.laz, written in a thread beside the other outputs
     try:
         with Steps(quiet) as steps:
             clouds = read_stations(paths, steps)
@@ -141,14 +143,17 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                     raise StemmapError("the plot crop contains no points")
             xyz = cloud.xyz
             with steps.step("Fitting the ground"):
+                # the column index of the measurement and the scanned area need x, y only: both
+                # are computed beside the ground fit
+                columns = Background(_columns_and_area, xyz, bool(plot and plot.radius_m))
                 ground = fit_ground(xyz, cfg.terrain)
                 hag = ground.height_above(xyz)
+                index, scanned = columns.result()  # (ready before the detection forks its workers)
             where = Path(cloud.source).name if reg is None else f"registered cloud of {len(clouds)} stations"
             try:
                 with steps.step("Detecting stems"):
                     candidates = detect_stems(xyz, hag, cfg.stems, seed=cfg.seed, workers=cfg.workers)
                 with steps.step("Measuring stems", total=len(candidates)) as advance:
-                    index = ColumnIndex(xyz[:, :2])
                     trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance,
                                           intensity=cloud.attrs.get("intensity"),
                                           source=cloud.attrs.get("point_source_id"), index=index)
@@ -157,7 +162,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             if plot and plot.radius_m:
                 area, area_method = np.pi * plot.radius_m ** 2, "plot circle"
             else:
-                area = min(stand_area_m2(trees), scanned_area_m2(xyz))
+                area = min(stand_area_m2(trees), scanned)
                 area_method = "convex hull of the stems widened by half the stem spacing"
             summary = {
                 "version": __version__, "n_trees": len(trees), "plot": plot_figures(trees, area),
@@ -167,17 +172,19 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
             }
             rows = None
             with steps.step("Writing outputs"):
+                tid = label_points(xyz, hag, trees, index=index).astype(np.uint32)
+                cls = classify_points(hag, tid)
+                kept = {k: cloud.attrs[k] for k in ("intensity", "point_source_id") if k in cloud.attrs}
+                out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid, **kept}, cloud.crs)
+                # the cloud (compressed on other threads: the GIL is free) beside the other files
+                cloud_job = Background(write_cloud, outdir.path("cloud.laz"), out_cloud)
                 write_trees_csv(outdir.path("trees.csv"), trees, cloud.offset)
                 if reg is not None:
                     rows = reg.rows()
                     reg.write_csv(outdir.path("stations.csv"))
                     summary["stations"] = rows
-                tid = label_points(xyz, hag, trees, index=index).astype(np.uint32)
-                cls = classify_points(hag, tid)
-                out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid,
-                                  **({"intensity": cloud.attrs["intensity"]} if "intensity" in cloud.attrs else {})},
-                                  cloud.crs)
-                write_cloud(outdir.path("cloud.laz"), out_cloud)
+                if not write_report:
+                    cloud_job.result()
             evaluation = None
             if reference is not None:
                 from .evaluate import evaluate as run_evaluate, read_reference
@@ -185,7 +192,6 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 summary["evaluation"] = evaluation.summary() if hasattr(evaluation, "summary") else None
             summary["run"] = run_info(paths, cfg, steps, t0)
             summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
-            write_text(outdir.path("summary.json"), json.dumps(summary, indent=2, default=_json_default))
             if write_report:
                 from .report.html import write_report as report
                 with steps.step("Writing report.html"):
@@ -193,11 +199,28 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                     sample = xyz[rng.choice(len(xyz), 200_000, replace=False)] if len(xyz) > 200_000 else xyz
                     report(outdir.path("report.html"), trees, summary, stations=rows, evaluation=evaluation,
                            cloud_sample=sample, run_info=summary["run"], offset=cloud.offset)
+                with steps.step("Writing outputs"):  # (the rest of the cloud's time, if any)
+                    cloud_job.result()
+                summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
+            write_text(outdir.path("summary.json"), json.dumps(summary, indent=2, default=_json_default))
         written = outdir.commit()
     except BaseException:
+        if cloud_job is not None:  # let it finish before its folder goes: nothing half-written is left
+            try:
+                cloud_job.result()
+            except BaseException:
+                pass
         outdir.abort()
         raise
     return Result(trees, summary, written)
+
+
+def _columns_and_area(xyz: np.ndarray, cropped: bool):
+    """The ``ColumnIndex`` of the cloud and its ``scanned_area_m2`` (None for a plot crop,
+    whose area is the circle's)."""
+    from .stems.measure import ColumnIndex
+
+    return ColumnIndex(xyz[:, :2]), (None if cropped else scanned_area_m2(xyz))
 
 
 def register_only(paths: list[Path], out: Path, cfg: Config, *, force: bool = False, quiet: bool = False) -> Result:

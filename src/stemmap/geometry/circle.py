@@ -4,7 +4,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 
 @dataclass
@@ -57,6 +56,8 @@ def fit_algebraic(xy: np.ndarray) -> Circle:
 def fit_geometric(xy: np.ndarray, start: Circle | None = None, loss: str = "linear",
                   f_scale: float = 0.01) -> Circle:
     """Geometric least squares (orthogonal distances), started from the algebraic fit."""
+    from scipy.optimize import least_squares  # (imported on use: a tenth of a second, off the inventory's path)
+
     s = start or fit_algebraic(xy)
     res = least_squares(lambda q: residuals(xy, *q), x0=[s.cx, s.cy, max(s.r, 1e-3)],
                         loss=loss, f_scale=f_scale, method="trf" if loss != "linear" else "lm")

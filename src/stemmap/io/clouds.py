@@ -35,7 +35,8 @@ def read_cloud(path: str | Path) -> Cloud:
         raise InputError(path, "unknown point-cloud format (expected LAS, LAZ or PLY)")
     if len(cloud) == 0:
         raise InputError(path, "cloud has no points")
-    if not np.isfinite(cloud.xyz).all():  # (one pass; the count only when something is wrong)
+    # (LAS coordinates are integer counts times finite scales, checked by read_las: finite)
+    if magic != b"LASF" and not np.isfinite(cloud.xyz).all():  # (one pass; the count only when something is wrong)
         bad = ~np.isfinite(cloud.xyz).all(axis=1)
         raise InputError(path, f"{int(bad.sum())} of {len(cloud)} points have NaN or infinite coordinates")
     return cloud

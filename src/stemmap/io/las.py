@@ -26,6 +26,8 @@ def read_las(path: str | Path) -> Cloud:
     hdr = las.header
     offset = np.asarray(hdr.offsets, dtype=np.float64)
     scale = np.asarray(hdr.scales, dtype=np.float64)
+    if not (np.isfinite(scale).all() and np.isfinite(offset).all()):
+        raise InputError(path, f"the header's scales {scale.tolist()} or offsets {offset.tolist()} are not finite")
     xyz = np.empty((len(las.points), 3))
     # integer counts times scale keep full float64 precision relative to the offset
     # (multiplied straight into the columns: no float copy of the counts)
@@ -94,8 +96,11 @@ def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
             points[k] = np.asarray(v).astype(points[k].dtype)
         else:
             points[k] = np.asarray(v)
-    las = laspy.LasData(hdr, points)
     with atomic_path(path) as tmp:
         compress = path.suffix.lower() == ".laz"
         backend = laspy.LazBackend.LazrsParallel if compress and laspy.LazBackend.LazrsParallel.is_available() else None
-        las.write(str(tmp), do_compress=compress, laz_backend=backend)
+        # the writer itself (not LasData.write): LasData computes the header's extremes and
+        # return counts once more before the writer does (the same file, two passes fewer)
+        with open(tmp, "wb") as f, laspy.LasWriter(f, hdr, do_compress=compress, laz_backend=backend,
+                                                   closefd=False) as writer:
+            writer.write_points(points)

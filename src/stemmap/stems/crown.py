@@ -38,11 +38,12 @@ def _axis_distance(xyz_h: np.ndarray, axes: list[StemAxis], radii: np.ndarray,
     return cand[rows, j], d[rows, j]
 
 
-def axis_candidates(xy: np.ndarray, axes: list[StemAxis], k: int = 4) -> np.ndarray:
-    """The k stems whose breast-height positions are nearest to each point, (N, k)."""
+def axis_candidates(xy: np.ndarray, axes: list[StemAxis], k: int = 4, workers: int = -1) -> np.ndarray:
+    """The k stems whose breast-height positions are nearest to each point, (N, k), nearest
+    first (a KD-tree query on ``workers`` threads, -1: all cores)."""
     k = min(k, len(axes))
     base = np.array([a.xy(1.3) for a in axes])
-    _, cand = cKDTree(base).query(xy, k=k, workers=-1)  # millions of points
+    _, cand = cKDTree(base).query(xy, k=k, workers=workers)  # millions of points
     return cand.reshape(len(xy), k)
 
 

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from ..config import StemsConfig
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, offsets_arc_deg, residuals
-from ..parallel import map_items
+from ..parallel import Background, map_items
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
@@ -76,9 +76,13 @@ class SliceStats:
     largest_cluster: int
 
 
-def breast_height_slice(hag: np.ndarray, cfg: StemsConfig) -> np.ndarray:
-    """Step 1: indices of the points in the detection slice above the local ground."""
-    return np.flatnonzero((hag >= cfg.slice_low_m) & (hag < cfg.slice_high_m))
+def breast_height_slice(hag: np.ndarray, cfg: StemsConfig, within: np.ndarray | None = None) -> np.ndarray:
+    """Step 1: indices of the points in the detection slice above the local ground (among
+    the sorted indices ``within`` when given: a band holding every slice, cut once)."""
+    if within is None:
+        return np.flatnonzero((hag >= cfg.slice_low_m) & (hag < cfg.slice_high_m))
+    h = hag[within]
+    return within[(h >= cfg.slice_low_m) & (h < cfg.slice_high_m)]
 
 
 def slice_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0,
@@ -263,14 +267,15 @@ def opaque_ransac(xy: np.ndarray, band: float, r_lo: float, r_hi: float,
     return hyp[0] if hyp else (None, np.zeros(len(xy), bool))
 
 
-def fast_median(a: np.ndarray) -> float:
+def fast_median(a: np.ndarray, overwrite: bool = False) -> float:
     """Median of a 1D array by ``np.partition`` (``np.median``'s overhead dominates the many
-    small fits of the tracking)."""
+    small fits of the tracking); ``overwrite``: ``a`` is a temporary of the caller's and may
+    be reordered (no copy)."""
     n = len(a)
     if n == 0:
         return float("nan")
     k = n // 2
-    q = a.copy()  # (what np.partition does, without its dispatch)
+    q = a if overwrite else a.copy()  # (what np.partition does, without its dispatch)
     if n % 2:
         q.partition(k)
         return float(q[k])
@@ -362,9 +367,9 @@ def refine_circle(xy: np.ndarray, start: tuple[float, float, float], band: float
         dxa, dya = x - cx, y - cy
         da = np.hypot(dxa, dya)
         e_all = da - r
-        ei = e_all[inl]
-        med = fast_median(ei)
-        sigma = max(1.4826 * fast_median(np.abs(ei - med)), min_sigma)
+        ei = e_all[inl]  # (a fresh array: its median may reorder it)
+        med = fast_median(ei, overwrite=True)
+        sigma = max(1.4826 * fast_median(np.abs(ei - med), overwrite=True), min_sigma)
         new = full_new = (e_all >= med - k * sigma) & (e_all <= med + k_hi * sigma)
         if trim > 0:
             new = full_new.copy()
@@ -546,10 +551,13 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
     cfg = cfg or StemsConfig()
     if cfg.slice_high_m <= cfg.slice_low_m:
         raise NoTreesError(f"empty detection slice: slice_high_m {cfg.slice_high_m} ≤ slice_low_m {cfg.slice_low_m}")
-    found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers)
-    for k, (lo, hi) in enumerate(upper_slices(cfg), start=1):
+    uppers = upper_slices(cfg)
+    top = max([cfg.slice_high_m] + [hi for _, hi in uppers])
+    band = np.flatnonzero((hag >= cfg.slice_low_m) & (hag < top))  # every slice's points, cut once
+    found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers, within=band)
+    for k, (lo, hi) in enumerate(uppers, start=1):
         found += slice_stems(xyz, hag, cfg.model_copy(update={"slice_low_m": lo, "slice_high_m": hi}),
-                             (seed, k), known=found, workers=workers)[0]
+                             (seed, k), known=found, workers=workers, within=band)[0]
     return reject_rough(found), stats
 
 
@@ -581,13 +589,14 @@ def _cluster_stems(w: _ClusterWork, i: int) -> list[StemCandidate]:
 
 
 def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[int, int],
-                known: list[StemCandidate] | None = None, workers: int = 0) -> tuple[list[StemCandidate], SliceStats]:
+                known: list[StemCandidate] | None = None, workers: int = 0,
+                within: np.ndarray | None = None) -> tuple[list[StemCandidate], SliceStats]:
     """Steps 1–5 in the slice ``cfg.slice_low_m``–``slice_high_m``. ``known``: stems found
     already (in a lower slice): their surroundings (radius + 0.5 m, room for a lean) are
     left out, so that only stems hidden lower down are found here. ``seed``: (run seed,
     slice number); every cluster draws from its own stream, so the result does not depend
-    on the number of ``workers``."""
-    sel = breast_height_slice(hag, cfg)
+    on the number of ``workers``. ``within``: sorted indices of a height band holding the slice."""
+    sel = breast_height_slice(hag, cfg, within)
     if known and len(sel):
         kxy = np.array([[c.x, c.y] for c in known])
         d, j = cKDTree(kxy).query(xyz[sel, :2])
@@ -599,9 +608,10 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[
     spacing = slice_spacing(pts)
     voxel, dist, min_points = auto_sizes(spacing, cfg)
     vox, _ = voxel_downsample(pts, voxel)
+    everything_tree = Background(cKDTree, vox[:, :2])  # (for step 5: built beside steps 3–4)
     knn = cKDTree(vox).query(vox, k=10, workers=-1) if len(vox) > 10 else None
     spacing_v = slice_spacing(vox, knn_dist=None if knn is None else knn[0])
-    everything = (vox, cKDTree(vox[:, :2]))
+    all_vox = vox
     vert = vertical_surface_mask(vox, nb=None if knn is None else knn[1])
     vox = vox[vert]
     n_cl, labels = euclidean_clusters(vox, dist)
@@ -618,6 +628,7 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[
         if np.ptp(p[:, 2]) < 0.5 * (cfg.slice_high_m - cfg.slice_low_m):  # a twig, not a trunk
             continue
         clusters.append(order[starts[lab]:starts[lab + 1]])
+    everything = (all_vox, everything_tree.result())  # (ready before the workers fork)
     state = _ClusterWork(vox, clusters, cfg, max(spacing_v, voxel), min_points, everything, seed)
     found: list[StemCandidate] = []
     h_mid = 0.5 * (cfg.slice_low_m + cfg.slice_high_m)

@@ -40,10 +40,10 @@ from ..config import Config
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, fit_algebraic
 from ..inventory import Tree
-from ..parallel import map_items
+from ..parallel import Background, map_items
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
-from .section import (OVAL_MIN_ARC_CLEAN_DEG, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
+from .section import (OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
                       strong_returns)
 from .detect import StemCandidate, opaque_ransac, refine_circle
 
@@ -437,7 +437,7 @@ def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: 
                             None if source is None else source[col])
     p = xyz[col] if strong is None else xyz[col[strong]]
     fit = dbh_from_section(p, sm.axis, r0, taper, hb, sm.band, m.outlier_sigma,
-                           OVAL_MIN_ARC_DEG if strong is None else OVAL_MIN_ARC_CLEAN_DEG)
+                           OVAL_MIN_ARC_DEG if strong is None else 0.0)
     if fit is None:
         return None
     c = sm.dbh
@@ -579,16 +579,18 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
             f"{cfg.stems.max_dbh_cm:g} cm (shrubs or saplings only?)")
     axes = [s.axis for s in measured]
     radii = np.array([s.dbh.r for s in measured])
-    heights, visible = assign_crowns(xyz, hag, axes, radii, cfg)
-    trees: list[Tree] = []
-    # the candidate axes of every column point, once (the columns overlap)
+    # the candidate axes of every column point, once (the columns overlap), in a thread beside
+    # the crown assignment (both read the axes only)
     in_col = np.zeros(len(xyz), bool)
     for sm in measured:
         in_col[sm.column] = True
     union = np.flatnonzero(in_col)
+    candidates_of_columns = Background(axis_candidates, xyz[union, :2], axes, 4, 1)
+    heights, visible = assign_crowns(xyz, hag, axes, radii, cfg)
+    trees: list[Tree] = []
     where = np.zeros(len(xyz), np.int64)
     where[union] = np.arange(len(union))
-    cand_all = axis_candidates(xyz[union, :2], axes)
+    cand_all = candidates_of_columns.result()
     state.measured, state.axes, state.radii = measured, axes, radii
     state.cand_all, state.where = cand_all, where
     state.voxel = max(0.05, 2.0 * candidates_spacing)

@@ -15,9 +15,10 @@ local curvature of whatever arc the stations saw. The section above it holds man
    ``ρ(φ) = r_j + a cos 2φ + b sin 2φ``, are fitted together by Gauss–Newton (the slabs'
    3×3 blocks eliminated by their Schur complement), with a ridge prior of
    ``OVALITY_PRIOR`` · r on (a, b). The mean radius r_j is the area-equivalent radius to first
-   order. On narrower arcs the ovality cannot be told from the footprint blooming at the
-   silhouette edges, and the circles stay (``OVAL_MIN_ARC_CLEAN_DEG`` when ``strong_returns``
-   removed the blooming).
+   order. Once ``strong_returns`` has removed the blooming at the silhouette edges the fit is
+   made on any arc (on a narrow one the prior keeps the section near a circle, whose curvature
+   is all a one-sided view can tell); without intensities only where the arcs reach
+   ``OVAL_MIN_ARC_DEG``, since the blooming would otherwise pass for ovality.
 3. ``dbh_from_section`` — the radii carried down to breast height along the stem's taper; the
    median is the DBH radius.
 
@@ -40,9 +41,8 @@ SECTION_M = (0.3, 2.5)  # the slabs' span above breast height, m
 SLICE_STEP_M = 0.1  # spacing (and thickness) of the slabs along the axis, m
 MAX_STRAY = 0.2  # a slab radius farther than this (relative) from the prediction is dropped
 MIN_SLABS = 3
-OVAL_MIN_ARC_DEG = 200.0  # the slabs' arcs cover at least this much for the ovality fit, degrees
-OVAL_MIN_ARC_CLEAN_DEG = 150.0  # ... when the weak returns at the silhouettes were left out
-OVALITY_PRIOR = 0.02  # prior σ of the second harmonic's amplitude relative to the radius
+OVAL_MIN_ARC_DEG = 200.0  # without intensities the slabs' arcs cover this much for the ovality fit, degrees
+OVALITY_PRIOR = 0.01  # prior σ of the second harmonic's amplitude relative to the radius
 K_OUT = 2.0  # outward residuals beyond this many σ are rejected (mixed pixels, blooming)
 WEAK_RETURN = 0.5  # returns below this fraction of the station's median intensity on the stem are left out
 
