@@ -5,7 +5,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast bench clean
+.PHONY: install browser demo test test-fast bench clean
+# root installs the browser test's Debian packages itself; anyone else through sudo (no prompt)
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo -n)
 
 install: $(STAMP)
 
@@ -18,7 +20,14 @@ $(STAMP): pyproject.toml
 demo: install
 	$(BIN)/stemmap demo -o demo_out --force
 
-test: install
+# the report's browser test drives Debian's headless Chromium through chromedriver
+browser:
+	@command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1 || \
+	  ( $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq \
+	    --no-install-recommends chromium chromium-driver >/dev/null ) || \
+	  echo "warning: could not install chromium and chromium-driver: the browser test will be skipped"
+
+test: install browser
 	$(BIN)/python -m pytest -n 2 tests
 
 test-fast: install

@@ -111,3 +111,22 @@ def test_single_cloud_without_stems_says_why(tmp_path):
     r = run("inventory", p, "-o", tmp_path / "out", "--quiet")
     one_line_error(r, "lawn.ply", "no trees found", "above ground")
     assert not (tmp_path / "out").exists()
+
+
+def test_crs_option_is_written_and_a_bad_one_named(tmp_path):
+    """--crs gives the outputs a CRS the input file does not carry; an unknown one is one line."""
+    import laspy
+    import pyogrio
+    import pyproj
+
+    from conftest import REAL_LAZ
+
+    one_line_error(run("inventory", REAL_LAZ, "-o", tmp_path / "bad", "--crs", "EPSG:99999"), "EPSG:99999")
+    assert not (tmp_path / "bad").exists()
+    out = tmp_path / "utm"
+    r = run("inventory", REAL_LAZ, "-o", out, "--crs", "EPSG:32632", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert r.output.strip().splitlines()[-1].startswith(f"wrote 6 file(s) to {out}")
+    utm = pyproj.CRS.from_epsg(32632)
+    assert pyproj.CRS.from_user_input(pyogrio.read_info(out / "trees.gpkg")["crs"]).equals(utm)
+    assert laspy.read(out / "cloud.laz").header.parse_crs().equals(utm)

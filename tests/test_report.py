@@ -49,13 +49,13 @@ def test_report_is_offline_and_has_one_marker_per_tree(tmp_path):
     figs = figures(text)
     stem = figs["fig-stemmap"]
     go.Figure(stem)  # a valid plotly figure
-    (tr,) = [t for t in stem["data"] if t["name"] == "trees"]
+    tr = stem["data"][0]  # the trees: the first trace
     assert len(tr["x"]) == len(tr["y"]) == len(tr["marker"]["size"]) == len(trees)
     assert tr["x"][3] == pytest.approx(trees[3].x) and tr["text"][3] == "4"
     big, small = np.argmax([t.dbh_cm for t in trees]), np.argmin([t.dbh_cm for t in trees])
     assert tr["marker"]["size"][big] > tr["marker"]["size"][small]  # sized by DBH
     assert tr["marker"]["color"][5] == pytest.approx(trees[5].quality)
-    (stn,) = [t for t in stem["data"] if t["name"] == "stations"]
+    (stn,) = [t for t in stem["data"] if t["name"] == "scan station"]
     assert stn["x"] == [0.0, 5.0]
     go.Figure(figs["fig-dbh"])
     # plot figures with units, from summary["plot"]
@@ -78,7 +78,7 @@ def test_report_tolerates_a_bare_summary_and_rows_from_csv(tmp_path):
     write_trees_csv(tmp_path / "trees.csv", trees)
     rows = read_trees_csv(tmp_path / "trees.csv")
     text = write_report(tmp_path / "r1.html", rows, {}).read_text()
-    (tr,) = [t for t in figures(text)["fig-stemmap"]["data"] if t["name"] == "trees"]
+    tr = figures(text)["fig-stemmap"]["data"][0]
     assert len(tr["x"]) == 8
     assert "per-hectare figures are not given" in text
     text = write_report(tmp_path / "r2.html", [], None).read_text()
@@ -107,10 +107,18 @@ def test_report_with_cloud_and_evaluation(tmp_path):
     cloud = rng.normal(size=(250_000, 3)) * [5, 5, 3] + [500_000.0, 4_100_000.0, 300.0]
     text = write_report(tmp_path / "r.html", trees, summary_for(trees), evaluation=ev, cloud_sample=cloud).read_text()
     figs = figures(text)
-    c = figs["fig-cloud"]["data"][0]
-    pts = np.frombuffer(base64.b64decode(c["x"]["bdata"]), "<f4")
-    assert len(pts) == 200_000  # decimated to the cap
-    assert abs(float(pts.mean())) < 5.0  # shifted to a local origin, so float32 keeps mm
+    view = json.loads(re.search(r'<script type="application/json" class="cloud-data"[^>]*>(.*?)</script>', text,
+                                flags=re.S).group(1))
+    assert view["n"] == 200_000  # decimated to the cap
+    q = np.frombuffer(base64.b64decode(view["pos"]), "<u2").reshape(-1, 3)
+    xyz = q / 65535 * np.array(view["span"]) - np.array(view["span"]) / 2 + view["centre"]
+    assert np.abs(xyz.mean(0) - [500_000.0, 4_100_000.0, 300.0]).max() < 0.1  # quantised over the box
+    assert len(base64.b64decode(view["h"])) == 200_000
+    # one stem circle per tree: DBH radius at breast height above its ground (relative to the centre)
+    assert len(view["trees"]) == n
+    t0 = view["trees"][0]
+    assert t0[3] == pytest.approx(trees[0].dbh_cm / 200, abs=1e-4) and t0[4] == trees[0].tree_id
+    assert t0[2] + view["centre"][2] == pytest.approx(trees[0].z_ground + 1.3, abs=2e-3)
     sc = figs["fig-eval-scatter"]
     go.Figure(sc)
     (pts_tr,) = [t for t in sc["data"] if t["name"] == "matched trees"]
@@ -141,3 +149,41 @@ def test_report_package_import_is_cheap():
     code = "import sys, stemmap.report; print('plotly' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_stem_map_has_equal_aspect_over_the_data_and_a_trajectory(tmp_path):
+    trees = make_trees(30)
+    traj = np.column_stack([np.linspace(-10, 10, 50), np.linspace(-3, 3, 50)])
+    text = write_report(tmp_path / "r.html", trees, summary_for(trees), trajectory=traj).read_text()
+    stem = figures(text)["fig-stemmap"]
+    xr, yr = stem["layout"]["xaxis"]["range"], stem["layout"]["yaxis"]["range"]
+    xs = [t.x for t in trees] + [0.0, 5.0]
+    ys = [t.y for t in trees] + [0.0, 5.0]
+    assert xr[0] < min(xs) and xr[1] > max(xs) and xr[1] - xr[0] < 1.3 * (max(xs) - min(xs)) + 5
+    assert yr[0] < min(ys) and yr[1] > max(ys)
+    assert stem["layout"]["yaxis"]["scaleanchor"] == "x"
+    (tj,) = [t for t in stem["data"] if t["name"] == "trajectory"]
+    assert len(tj["x"]) == 50 and tj["mode"] == "lines"
+
+
+def test_report_tables_list_every_tree_and_the_plot_figures_carry_keys(tmp_path):
+    trees = make_trees(120)
+    summary = summary_for(trees)
+    text = write_report(tmp_path / "r.html", trees, summary).read_text()
+    table = text.split('id="tree-table"')[1].split("</table>")[0]
+    assert table.count("<tr>") == 121
+    for key in ("stems_per_ha", "basal_area_m2_per_ha", "dominant_height_m"):
+        assert f'data-key="{key}"' in text.split('id="plot-figures"')[1].split("</table>")[0]
+    assert "-0.0<" not in text and "All 32 settings" not in text  # (no Config dump given here)
+
+
+def test_run_section_shows_changed_settings_first(tmp_path):
+    from stemmap.config import Config
+    cfg = Config().model_dump(mode="json")
+    cfg["stems"]["min_dbh_cm"] = 9.5
+    trees = make_trees(5)
+    text = write_report(tmp_path / "r.html", trees, {}, run_info={"settings": cfg, "numpy": "9.9"}).read_text()
+    run = text.split('id="run"')[1]
+    assert "Changed from the defaults" in run and "stems.min_dbh_cm</code> = 9.5" in run
+    assert run.index("Changed from the defaults") < run.index("<details>")
+    assert "numpy 9.9" in run

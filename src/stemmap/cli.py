@@ -27,6 +27,8 @@ OutOpt = typer.Option(..., "-o", "--out", help="output folder (created; must be 
 ForceOpt = typer.Option(False, "--force", help="allow writing into a non-empty output folder")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="no progress display")
 ConfigOpt = typer.Option(None, "--config", help="TOML file with settings (see `stemmap config`); units as in each setting's description")
+LogOpt = typer.Option(None, "--log-json", help="append machine-readable logs to this file: one JSON object per line "
+                      "(start, each step with its seconds, warnings, files written, the end or the error)")
 
 
 def _fail(msg: str, code: int = 1):
@@ -34,19 +36,46 @@ def _fail(msg: str, code: int = 1):
     raise typer.Exit(code)
 
 
-def _run(fn):
-    """Run a command body: user errors become one line on stderr and exit code 1."""
+def _run(fn, log_json: Optional[Path] = None):
+    """Run a command body: user errors become one line on stderr and exit code 1; with
+    ``log_json`` the run is logged there as JSON lines (see ``logs``)."""
+    import time
+
+    from . import logs
     from .allocator import keep_freed_memory
 
     keep_freed_memory()
+    t0 = time.perf_counter()
+    if log_json is not None:
+        try:
+            logs.open_json_log(log_json)
+        except OSError as exc:
+            _fail(f"{log_json}: cannot write the JSON log ({exc.strerror or exc})")
+        command = sys._getframe(1).f_code.co_name  # the subcommand's function
+        argv = sys.argv[1:] if Path(sys.argv[0]).name == "stemmap" else None  # (None when called as a library)
+        logs.event("start", f"stemmap {command}", command=command, argv=argv)
+
+    def end(code: int, error: str | None = None):
+        logs.event("end", "failed" if code else "done", exit_code=code, error=error,
+                   seconds=round(time.perf_counter() - t0, 3))
+        logs.close_json_log()
+
     try:
-        return fn()
+        res = fn()
     except StemmapError as exc:
+        end(1, str(exc))
         _fail(str(exc))
     except KeyboardInterrupt:
+        end(130, "interrupted")
         _fail("interrupted", 130)
     except MemoryError:
+        end(1, "out of memory")
         _fail("out of memory: try the tiled processing or a smaller plot crop")
+    except BaseException as exc:  # a bug: logged, then the traceback as usual
+        end(1, f"{type(exc).__name__}: {exc}")
+        raise
+    end(0)
+    return res
 
 
 def _config(path):
@@ -65,7 +94,13 @@ def _centre(text: Optional[str]):
 
 
 def _written(paths, outdir):
-    names = ", ".join(sorted(p.name for p in paths))
+    """The final line of a command: what was written where."""
+    from . import logs
+
+    names = ", ".join(sorted(str(Path(p).relative_to(outdir)) if Path(p).is_relative_to(outdir) else Path(p).name
+                             for p in paths))
+    logs.event("written", f"wrote {len(paths)} file(s) to {outdir}", outdir=str(outdir),
+               files=sorted(str(p) for p in paths))
     out.print(f"wrote {len(paths)} file(s) to {outdir}: {names}", highlight=False, soft_wrap=True)
 
 
@@ -77,22 +112,24 @@ def inventory(
     plot_radius: Optional[float] = typer.Option(None, "--plot-radius", help="crop to a circular plot of this radius, m (default: no crop; area = scanned ground)"),
     plot_centre: Optional[str] = typer.Option(None, "--plot-centre", help="plot centre X,Y in the output frame, m (default: median of the points)"),
     reference: Optional[Path] = typer.Option(None, "--reference", help="field tally CSV to evaluate against (adds the evaluation to the report)"),
+    crs: Optional[str] = typer.Option(None, "--crs", help="CRS of the input coordinates, e.g. EPSG:32632 (default: the files' own, if any; else a local frame in metres); written into trees.gpkg, trees.geojson and cloud.laz"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
 ):
-    """Measure every tree of a plot: trees.csv, summary.json, cloud.laz, report.html (and stations.csv for several stations)."""
+    """Measure every tree of a plot: trees.csv, trees.gpkg, trees.geojson, summary.json, cloud.laz, report.html (and stations.csv for several stations)."""
     def body():
         from .pipeline import Plot, inventory as run
         cfg = _config(config)
         plot = Plot(_centre(plot_centre), plot_radius) if plot_radius is not None else None
         if plot_radius is not None and plot_radius <= 0:
             raise StemmapError("--plot-radius must be positive (metres)")
-        res = run(list(paths), out_dir, cfg, force=force, quiet=quiet, plot=plot, reference=reference)
+        res = run(list(paths), out_dir, cfg, force=force, quiet=quiet, plot=plot, reference=reference, crs=crs)
         p = res.summary["plot"]
         out.print(f"{res.summary['n_trees']} trees, {p['stems_per_ha']:.0f} stems/ha, "
                   f"basal area {p['basal_area_m2_per_ha']:.1f} m²/ha", highlight=False)
         _written(res.written, out_dir)
-    _run(body)
+    _run(body, log_json)
 
 
 @app.command()
@@ -102,13 +139,14 @@ def register(
     config: Optional[Path] = ConfigOpt,
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
 ):
     """Register stations from their trees into the frame of the first file: stations.csv, merged.laz."""
     def body():
         from .pipeline import register_only
         res = register_only(list(paths), out_dir, _config(config), force=force, quiet=quiet)
         _written(res.written, out_dir)
-    _run(body)
+    _run(body, log_json)
 
 
 @app.command()
@@ -123,18 +161,21 @@ def evaluate(
     max_distance: Optional[float] = typer.Option(None, "--max-distance", help="with --stations: distance limit to the nearest station, m"),
     align: bool = typer.Option(False, "--align", help="first estimate a rigid 2D transform between the tally's frame and the trees' frame"),
     force: bool = ForceOpt,
+    quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
 ):
     """Compare a stem map with a field tally: matching, detection, commission, DBH and position errors."""
     def body():
         from .evaluate import run_evaluate_command
         res = run_evaluate_command(trees, reference, out_dir, plot=plot, gate_m=gate, min_dbh_cm=min_dbh,
-                                   stations=stations, max_distance_m=max_distance, align=align, force=force)
+                                   stations=stations, max_distance_m=max_distance, align=align, force=force,
+                                   quiet=quiet)
         s = res["summary"]
         out.print(f"detection {s['detection_rate']:.1%}, commission {s['commission_rate']:.1%}, "
                   f"DBH RMSE {s['dbh_rmse_cm']:.2f} cm" if s.get('dbh_rmse_cm') is not None else
                   f"detection {s['detection_rate']:.1%}", highlight=False)
         _written(res["written"], out_dir)
-    _run(body)
+    _run(body, log_json)
 
 
 @app.command()
@@ -149,6 +190,7 @@ def simulate(
     step: Optional[float] = typer.Option(None, "--step", min=0.05, max=5.0, help="angular step of the scanner, degrees (0.05–5; 0.25–0.6 realistic, default 0.25; larger is faster and sparser)"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
 ):
     """Simulate realistic scans of a stand with known truth (station files + truth_*.csv)."""
     def body():
@@ -161,14 +203,16 @@ def simulate(
         if step is not None:
             opts["angular_step_deg"] = step
         from .io.atomic import OutputDir
+        from .progress import Steps
         od = OutputDir(out_dir, force)
         try:
-            run(scenario, od.staging, seed=seed, plot=plot, **opts)
+            with Steps(quiet) as steps:
+                run(scenario, od.staging, seed=seed, plot=plot, steps=steps, **opts)
         except BaseException:
             od.abort()
             raise
         _written(od.commit(), out_dir)
-    _run(body)
+    _run(body, log_json)
 
 
 @app.command()
@@ -177,11 +221,36 @@ def demo(
     seed: int = typer.Option(1, "--seed", help="random seed of the simulated plot"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
 ):
     """Simulate a 30° slope plot with 5 stations, register, measure, evaluate against the truth, report."""
     def body():
         from .demo import run_demo
         run_demo(out_dir, seed=seed, force=force, quiet=quiet, console=out)
+    _run(body, log_json)
+
+
+@app.command()
+def view(
+    out_dir: Path = typer.Argument(..., help="an output folder of stemmap (inventory, evaluate or demo)"),
+    port: int = typer.Option(8765, "--port", min=0, max=65535, help="local port to serve on (the next free one if taken; 0: any)"),
+    browser: bool = typer.Option(True, "--browser/--no-browser", help="open the report in the default browser"),
+):
+    """Serve an output folder on localhost (127.0.0.1 only) and open its report.html; Ctrl+C stops."""
+    def body():
+        import time
+
+        from .view import open_in_browser, serve
+        server, url = serve(out_dir, port)
+        opened = browser and open_in_browser(url)
+        out.print(f"serving {out_dir} at {url}" + ("" if opened else " (open it in a browser)")
+                  + " — Ctrl+C to stop", highlight=False, soft_wrap=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            server.shutdown()
+            out.print("stopped", highlight=False)
     _run(body)
 
 

@@ -11,6 +11,7 @@ def run_demo(out: Path, seed: int = 1, force: bool = False, quiet: bool = False,
     from .evaluate import run_evaluate_command
     from .io.atomic import OutputDir
     from .pipeline import inventory
+    from .progress import Steps
     from .sim import simulate
 
     out = Path(out)
@@ -20,7 +21,8 @@ def run_demo(out: Path, seed: int = 1, force: bool = False, quiet: bool = False,
     scans = out / "scans"
     od = OutputDir(scans, force=True)
     try:
-        simulate("tls-slope", od.staging, seed=seed)
+        with Steps(quiet) as steps:
+            simulate("tls-slope", od.staging, seed=seed, steps=steps)
     except BaseException:
         od.abort()
         raise
@@ -29,9 +31,12 @@ def run_demo(out: Path, seed: int = 1, force: bool = False, quiet: bool = False,
     say(f"simulated {len(stations)} stations of a 30° slope plot in {scans}", highlight=False)
     res = inventory(stations, out / "inventory", Config(), force=True, quiet=quiet)
     ev = run_evaluate_command(out / "inventory" / "trees.csv", scans / "truth_trees.csv", out / "evaluation",
-                              stations=scans / "truth_stations.csv", max_distance_m=15.0, min_dbh_cm=10.0, force=True)
+                              stations=scans / "truth_stations.csv", max_distance_m=15.0, min_dbh_cm=10.0, force=True,
+                              quiet=quiet)
     s = ev["summary"]
     say(f"{res.summary['n_trees']} trees measured; detection {s['detection_rate']:.1%}, commission "
         f"{s['commission_rate']:.1%}, DBH RMSE {s['dbh_rmse_cm']:.2f} cm", highlight=False)
-    say(f"open {out / 'evaluation' / 'report.html'} (stem map with the evaluation against the truth)", highlight=False)
+    say(f"wrote the scans to {scans}, the inventory to {out / 'inventory'} and the evaluation to "
+        f"{out / 'evaluation'}; open {out / 'evaluation' / 'report.html'} or run `stemmap view {out}`",
+        highlight=False)
     return {"inventory": res, "evaluation": ev}

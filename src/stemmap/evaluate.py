@@ -731,16 +731,27 @@ def write_evaluation(out, ev: Evaluation) -> list[Path]:
 def run_evaluate_command(trees, reference, out_dir, *, plot=None, gate_m: float = 0.5,
                          min_dbh_cm: float = 7.0, stations=None, max_distance_m: float | None = None,
                          align: bool = False, align_rotation_deg: float = 0.0, force: bool = False,
-                         report: bool = True) -> dict:
+                         report: bool = True, quiet: bool = True) -> dict:
     """``stemmap evaluate``: evaluate and write evaluation.json, evaluation_trees.csv, the two
     figures and (``report``) a report.html with the stem map and the evaluation, into a new
     ``out_dir``. A summary.json beside a trees.csv lends its plot figures to the report.
-    Returns {"summary": evaluation.json dict, "written": paths, "evaluation": Evaluation}."""
+    Returns {"summary": evaluation.json dict, "written": paths, "evaluation": Evaluation}.
+    ``quiet=False`` shows the steps' progress."""
     from .io.atomic import OutputDir
+    from .progress import Steps
 
-    ev = evaluate(trees, reference, plot=plot, gate_m=gate_m, min_dbh_cm=min_dbh_cm, stations=stations,
-                  max_distance_m=max_distance_m, align=align, align_rotation_deg=align_rotation_deg)
-    od = OutputDir(out_dir, force)
+    with Steps(quiet) as steps:
+        with steps.step("Matching the trees with the reference"):
+            ev = evaluate(trees, reference, plot=plot, gate_m=gate_m, min_dbh_cm=min_dbh_cm, stations=stations,
+                          max_distance_m=max_distance_m, align=align, align_rotation_deg=align_rotation_deg)
+        od = OutputDir(out_dir, force)
+        with steps.step("Writing the evaluation and report.html"):
+            written = _write_evaluation_outputs(od, ev, trees, stations, report)
+    return {"summary": ev.to_dict(), "written": written, "evaluation": ev}
+
+
+def _write_evaluation_outputs(od, ev, trees, stations, report: bool) -> list:
+    """evaluation.json, evaluation_trees.csv, the figures and report.html into ``od``."""
     try:
         write_evaluation(od, ev)
         if report:
@@ -756,8 +767,7 @@ def run_evaluate_command(trees, reference, out_dir, *, plot=None, gate_m: float 
                    "settings": ev.settings}
             write_report(od.path("report.html"), trees, summary, stations=stations, evaluation=ev,
                          run_info=run, title="Stem map evaluation")
-        written = od.commit()
+        return od.commit()
     except BaseException:
         od.abort()
         raise
-    return {"summary": ev.to_dict(), "written": written, "evaluation": ev}

@@ -59,6 +59,18 @@ def read_stations(paths: list[Path], steps: Steps) -> list[Cloud]:
     return clouds
 
 
+def parse_crs(text: str) -> str:
+    """A CRS given by the user (``EPSG:32632``, a WKT, a PROJ string) as WKT; a one-line error
+    when pyproj does not know it."""
+    import pyproj
+
+    try:
+        return pyproj.CRS.from_user_input(text).to_wkt()
+    except pyproj.exceptions.CRSError:
+        raise StemmapError(f"--crs {text!r}: not a coordinate reference system pyproj knows "
+                           "(e.g. EPSG:32632 for UTM zone 32N)") from None
+
+
 def register(clouds: list[Cloud], cfg: Config, steps: Steps):
     """Register every station into the frame of the first; returns (registration, merged cloud)."""
     from .register.stations import merge_stations, register_stations
@@ -121,17 +133,24 @@ def run_info(paths, cfg: Config, steps: Steps, t0: float) -> dict:
 
 
 def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False, quiet: bool = False,
-              plot: Plot | None = None, reference: Path | None = None, write_report: bool = True) -> Result:
-    """The whole inventory of one plot: stations → registered cloud → trees and outputs."""
+              plot: Plot | None = None, reference: Path | None = None, write_report: bool = True,
+              crs: str | None = None) -> Result:
+    """The whole inventory of one plot: stations → registered cloud → trees and outputs.
+    ``crs``: the CRS of the input coordinates (overrides the files' own)."""
     from .stems.detect import detect_stems
-    from .stems.measure import label_points, measure_stems
+    from .stems.measure import measure_stems
 
     t0 = time.time()
+    crs = parse_crs(crs) if crs else None
     outdir = OutputDir(out, force)
-    cloud_job = None  # cloud.laz, written in a thread beside the other outputs
     try:
         with Steps(quiet) as steps:
             clouds = read_stations(paths, steps)
+            if crs is not None:
+                for c in clouds:
+                    if c.crs and not _same_crs(c.crs, crs):
+                        steps.log(f"{Path(c.source).name}: its CRS is replaced by --crs")
+                    c.crs = crs
             reg = None
             if len(clouds) > 1:
                 reg, cloud = register(clouds, cfg, steps)
@@ -171,48 +190,79 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs, "area_method": area_method,
             }
             rows = None
-            with steps.step("Writing outputs"):
-                tid = label_points(xyz, hag, trees, index=index).astype(np.uint32)
-                cls = classify_points(hag, tid)
-                kept = {k: cloud.attrs[k] for k in ("intensity", "point_source_id") if k in cloud.attrs}
-                out_cloud = Cloud(xyz, cloud.offset, {"classification": cls, "tree_id": tid, **kept}, cloud.crs)
-                # the cloud (compressed on other threads: the GIL is free) beside the other files
-                cloud_job = Background(write_cloud, outdir.path("cloud.laz"), out_cloud)
-                write_trees_csv(outdir.path("trees.csv"), trees, cloud.offset)
-                if reg is not None:
-                    rows = reg.rows()
-                    reg.write_csv(outdir.path("stations.csv"))
-                    summary["stations"] = rows
-                if not write_report:
-                    cloud_job.result()
+            if reg is not None:
+                rows = reg.rows()
+                reg.write_csv(outdir.path("stations.csv"))
+                summary["stations"] = rows
             evaluation = None
             if reference is not None:
                 from .evaluate import evaluate as run_evaluate, read_reference
                 evaluation = run_evaluate(trees, read_reference(reference), offset=cloud.offset)
                 summary["evaluation"] = evaluation.summary() if hasattr(evaluation, "summary") else None
             summary["run"] = run_info(paths, cfg, steps, t0)
-            summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
-            if write_report:
-                from .report.html import write_report as report
-                with steps.step("Writing report.html"):
-                    rng = np.random.default_rng(0)
-                    sample = xyz[rng.choice(len(xyz), 200_000, replace=False)] if len(xyz) > 200_000 else xyz
-                    report(outdir.path("report.html"), trees, summary, stations=rows, evaluation=evaluation,
-                           cloud_sample=sample, run_info=summary["run"], offset=cloud.offset)
-                with steps.step("Writing outputs"):  # (the rest of the cloud's time, if any)
-                    cloud_job.result()
-                summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
-            write_text(outdir.path("summary.json"), json.dumps(summary, indent=2, default=_json_default))
+            write_tree_outputs(outdir, steps, trees, summary, cloud, hag, index=index, stations=rows,
+                               evaluation=evaluation, report=write_report, t0=t0)
         written = outdir.commit()
     except BaseException:
-        if cloud_job is not None:  # let it finish before its folder goes: nothing half-written is left
+        outdir.abort()
+        raise
+    return Result(trees, summary, written)
+
+
+MAX_REPORT_POINTS = 200_000  # the report's 3D view: a random sample of the cloud
+
+
+def write_tree_outputs(outdir: OutputDir, steps: Steps, trees: list[Tree], summary: dict, cloud: Cloud,
+                       hag: np.ndarray, *, index=None, stations: list[dict] | None = None, evaluation=None,
+                       report: bool = True, t0: float | None = None) -> None:
+    """Step 6, the same for every command that produces trees: trees.csv, trees.gpkg,
+    trees.geojson, cloud.laz (classes, ``tree_id``, the CRS), report.html and summary.json
+    into ``outdir`` (``summary["run"]`` made by the caller; ``stations`` for the report's
+    map). cloud.laz is compressed in a thread meanwhile, and always
+    finished before this returns or raises, so the folder is never removed under it."""
+    from .io.gis import write_trees_gis
+    from .stems.measure import label_points
+
+    cloud_job = None
+    try:
+        with steps.step("Writing outputs"):
+            tid = label_points(cloud.xyz, hag, trees, index=index).astype(np.uint32)
+            cls = classify_points(hag, tid)
+            kept = {k: cloud.attrs[k] for k in ("intensity", "point_source_id") if k in cloud.attrs}
+            out_cloud = Cloud(cloud.xyz, cloud.offset, {"classification": cls, "tree_id": tid, **kept}, cloud.crs)
+            # the cloud (compressed on other threads: the GIL is free) beside the other files
+            cloud_job = Background(write_cloud, outdir.path("cloud.laz"), out_cloud)
+            write_trees_csv(outdir.path("trees.csv"), trees, cloud.offset)
+            write_trees_gis(outdir.path("trees.gpkg"), outdir.path("trees.geojson"), trees, cloud.offset, cloud.crs)
+        if report:
+            from .report.html import write_report
+            with steps.step("Writing report.html"):
+                n = len(cloud)
+                pick = np.random.default_rng(0).choice(n, MAX_REPORT_POINTS, replace=False) if n > MAX_REPORT_POINTS \
+                    else slice(None)
+                write_report(outdir.path("report.html"), trees, summary, stations=stations, evaluation=evaluation,
+                             cloud_sample=cloud.xyz[pick], cloud_hag=hag[pick], run_info=summary.get("run"),
+                             offset=cloud.offset)
+        with steps.step("Finishing cloud.laz"):  # (the rest of its compression, if any)
+            cloud_job.result()
+        if t0 is not None and "run" in summary:
+            summary["run"]["timings_s"]["total"] = round(time.time() - t0, 3)
+        write_text(outdir.path("summary.json"), json.dumps(summary, indent=2, default=_json_default))
+    finally:
+        if cloud_job is not None:  # (a no-op when it has finished; on an error: let it end first)
             try:
                 cloud_job.result()
             except BaseException:
                 pass
-        outdir.abort()
-        raise
-    return Result(trees, summary, written)
+
+
+def _same_crs(a: str, b: str) -> bool:
+    import pyproj
+
+    try:
+        return pyproj.CRS.from_user_input(a).equals(pyproj.CRS.from_user_input(b))
+    except pyproj.exceptions.CRSError:
+        return False
 
 
 def _columns_and_area(xyz: np.ndarray, cropped: bool):

@@ -7,6 +7,8 @@ import time
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from . import logs
+
 
 class Steps:
     """Named pipeline steps with a live spinner/bar on stderr and their wall times."""
@@ -40,12 +42,17 @@ class Steps:
             if task is not None:
                 self._progress.advance(task, n)
 
+        ok = False
         try:
             yield advance
+            ok = True
         finally:
-            self.timings[name] = round(self.timings.get(name, 0.0) + time.perf_counter() - t0, 3)
+            dt = time.perf_counter() - t0
+            self.timings[name] = round(self.timings.get(name, 0.0) + dt, 3)
+            logs.event("step", name, step=name, seconds=round(dt, 3), ok=ok)
             if task is not None:
                 self._progress.update(task, completed=total or 1, total=total or 1)
 
     def log(self, msg: str) -> None:
         self.console.print(msg)
+        logs.event("warning", msg)

@@ -8,6 +8,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from .. import logs
 from ..errors import StemmapError
 
 _UMASK = os.umask(0)
@@ -47,7 +48,8 @@ class OutputDir:
         self.out = Path(out)
         if self.out.exists() and not self.out.is_dir():
             raise StemmapError(f"{self.out}: output path exists and is not a folder")
-        if self.out.is_dir() and any(p.name != ".stemmap-staging" for p in self.out.iterdir()) and not force:
+        if self.out.is_dir() and any(not p.name.startswith(".stemmap-staging") and not logs.is_log_file(p)
+                                     for p in self.out.iterdir()) and not force:
             raise StemmapError(f"{self.out}: output folder is not empty (use --force to overwrite)")
         self.created = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)

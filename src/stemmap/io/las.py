@@ -7,7 +7,7 @@ import laspy
 import numpy as np
 
 from ..cloud import Cloud
-from ..errors import InputError
+from ..errors import InputError, StemmapError
 from .atomic import atomic_path
 
 #: standard dimensions kept as Cloud attributes when present and not all zero
@@ -51,6 +51,26 @@ def read_las(path: str | Path) -> Cloud:
     return Cloud(xyz, offset, attrs, crs, str(path))
 
 
+def _add_crs(hdr: laspy.LasHeader, crs: str) -> None:
+    """The CRS into a fresh header: an OGC WKT VLR and the global-encoding WKT bit (LAS 1.4,
+    point formats 6-10). WKT1, the OGC 01-009 WKT the LAS 1.4 specification names (LAStools and
+    older readers know no other), unless the CRS needs WKT2. An unreadable CRS is an error,
+    never silently dropped.
+    """
+    import pyproj
+
+    try:
+        c = pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise StemmapError(f"cannot write the CRS {crs!r} into the LAS header: {exc}") from None
+    try:
+        wkt = c.to_wkt("WKT1_GDAL")
+    except pyproj.exceptions.CRSError:
+        wkt = None
+    hdr.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt or c.to_wkt()))
+    hdr.global_encoding.wkt = True
+
+
 def _point_format(attrs: dict) -> int:
     return 6 if "gps_time" in attrs else 6
 
@@ -79,11 +99,7 @@ def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
     for k in extra:
         hdr.add_extra_dim(laspy.ExtraBytesParams(name=k, type=np.asarray(cloud.attrs[k]).dtype))
     if cloud.crs:
-        try:
-            import pyproj
-            hdr.add_crs(pyproj.CRS.from_user_input(cloud.crs))
-        except Exception:
-            pass
+        _add_crs(hdr, cloud.crs)
     # the record at its final size (assigning N values to an empty LasData regrows it by copying)
     points = laspy.ScaleAwarePointRecord.zeros(n, header=hdr)
     shift = cloud.offset - hdr.offsets

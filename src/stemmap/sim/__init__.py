@@ -45,7 +45,8 @@ from .truth import Truth, load_truth, shared_trees
 __all__ = ["simulate", "SCENARIOS", "ScenarioOptions", "load_truth", "Truth", "shared_trees"]
 
 
-def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, **options) -> dict:
+def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
     """Simulate ``scenario`` into ``out_dir`` (deterministic from ``seed``); returns the summary
-    with ``paths`` (stations, truth files), points per station and the run time."""
-    return run_tls(scenario, out_dir, seed=seed, plot=plot, **options)
+    with ``paths`` (stations, truth files), points per station and the run time. ``steps``: a
+    ``progress.Steps`` that shows the progress."""
+    return run_tls(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)

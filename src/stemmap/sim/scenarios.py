@@ -12,6 +12,7 @@ the truth is expressed in station_01's frame (the output frame of a multi-statio
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -130,8 +131,14 @@ def _csv(header: list[str], rows: list[list]) -> str:
     return buf.getvalue()
 
 
-def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, **options) -> dict:
-    """Simulate a multi-station TLS scenario and write the scans and the truth into ``out_dir``."""
+@contextlib.contextmanager
+def _no_step(name: str, total: int | None = 1):
+    yield lambda n=1: None
+
+
+def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
+    """Simulate a multi-station TLS scenario and write the scans and the truth into ``out_dir``
+    (``steps``: a ``progress.Steps`` showing the progress)."""
     if scenario not in SCENARIOS:
         raise StemmapError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
     unknown = set(options) - set(option_names())
@@ -149,104 +156,109 @@ def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, **opti
                 f.unlink()
     r_ter, r_stand, r_st, r_yaw, r_scan = np.random.default_rng(seed).spawn(5)
 
-    # the world: ground, then the stand on it
-    if opt.station_xy is not None:
-        reach = float(np.max(np.hypot(*np.asarray(opt.station_xy, float).T))) + opt.max_range_m
-    else:
-        reach = (opt.n_stations - 1) / 2 * opt.spacing_m + 1.0 + opt.max_range_m
-    surround = reach + 3.0 if opt.surround else 0.0
-    half = max(reach, PLOT_RADIUS) + 5.0
-    terrain = make_terrain(r_ter, (-half, half, -half, half), slope, opt.undulation_m, opt.micro_m, opt.litter)
-    stand = build_stand(r_stand, terrain, plot, surround_m=surround, shrubs_per_ha=opt.shrubs_per_ha,
-                        saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
-                        max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
-                        branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
-    st_xy = place_stations(r_st, opt, stand)
-    stand = clear_stations(stand, st_xy, opt.station_clearance_m)
-    scene = build_scene(stand, terrain)
-    sensor = TLSSensor(angular_step_deg=opt.angular_step_deg, tilt_deg=opt.tilt_deg, max_range_m=opt.max_range_m,
-                       noise_m=opt.noise_m, divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays,
-                       mix_span_m=opt.mix_span_m, pole_height_m=opt.pole_height_m)
+    step = steps.step if steps is not None else _no_step
+    with step("Building the stand"):
+        # the world: ground, then the stand on it
+        if opt.station_xy is not None:
+            reach = float(np.max(np.hypot(*np.asarray(opt.station_xy, float).T))) + opt.max_range_m
+        else:
+            reach = (opt.n_stations - 1) / 2 * opt.spacing_m + 1.0 + opt.max_range_m
+        surround = reach + 3.0 if opt.surround else 0.0
+        half = max(reach, PLOT_RADIUS) + 5.0
+        terrain = make_terrain(r_ter, (-half, half, -half, half), slope, opt.undulation_m, opt.micro_m, opt.litter)
+        stand = build_stand(r_stand, terrain, plot, surround_m=surround, shrubs_per_ha=opt.shrubs_per_ha,
+                            saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
+                            max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
+                            branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
+        st_xy = place_stations(r_st, opt, stand)
+        stand = clear_stations(stand, st_xy, opt.station_clearance_m)
+        scene = build_scene(stand, terrain)
+        sensor = TLSSensor(angular_step_deg=opt.angular_step_deg, tilt_deg=opt.tilt_deg, max_range_m=opt.max_range_m,
+                           noise_m=opt.noise_m, divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays,
+                           mix_span_m=opt.mix_span_m, pole_height_m=opt.pole_height_m)
 
-    # the stations: pose in the world (levelled, random heading)
-    yaws = r_yaw.uniform(-np.pi, np.pi, len(st_xy))
-    origins = np.column_stack([st_xy, terrain.z_at(st_xy) + sensor.pole_height_m])
-    T_w = []
-    for o, y in zip(origins, yaws):
-        T = np.eye(4)
-        T[:3, :3] = rot_z(y)
-        T[:3, 3] = o
-        T_w.append(T)
-    T_out = np.linalg.inv(T_w[0])  # world -> output frame (station_01)
+        # the stations: pose in the world (levelled, random heading)
+        yaws = r_yaw.uniform(-np.pi, np.pi, len(st_xy))
+        origins = np.column_stack([st_xy, terrain.z_at(st_xy) + sensor.pole_height_m])
+        T_w = []
+        for o, y in zip(origins, yaws):
+            T = np.eye(4)
+            T[:3, :3] = rot_z(y)
+            T[:3, 3] = o
+            T_w.append(T)
+        T_out = np.linalg.inv(T_w[0])  # world -> output frame (station_01)
 
     files, scans, n_points = [], [], []
     rngs = r_scan.spawn(len(st_xy))
-    for i, (o, y) in enumerate(zip(origins, yaws)):  # loop over stations
-        s = scan(scene, o, y, sensor, rngs[i])
-        name = f"station_{i + 1:02d}.laz"
-        write_cloud(out / name, Cloud(s.xyz, np.zeros(3), {"intensity": s.intensity,
-                                                           "gps_time": s.gps_time + 600.0 * i},
-                                      source=name))
-        if opt.write_point_truth:
-            with atomic_path(out / f"station_{i + 1:02d}_truth.npz") as tmp:
-                with open(tmp, "wb") as f:
-                    np.savez_compressed(f, kind=s.kind, obj=s.obj, range_true=s.range_true.astype(np.float32),
-                                        mixed=s.mixed)
-        files.append(name)
-        scans.append(s)
-        n_points.append(len(s.xyz))
+    with step(f"Scanning {len(origins)} stations", total=len(origins)) as advance:
+        for i, (o, y) in enumerate(zip(origins, yaws)):  # loop over stations
+            s = scan(scene, o, y, sensor, rngs[i])
+            name = f"station_{i + 1:02d}.laz"
+            write_cloud(out / name, Cloud(s.xyz, np.zeros(3), {"intensity": s.intensity,
+                                                               "gps_time": s.gps_time + 600.0 * i},
+                                          source=name))
+            if opt.write_point_truth:
+                with atomic_path(out / f"station_{i + 1:02d}_truth.npz") as tmp:
+                    with open(tmp, "wb") as f:
+                        np.savez_compressed(f, kind=s.kind, obj=s.obj, range_true=s.range_true.astype(np.float32),
+                                            mixed=s.mixed)
+            files.append(name)
+            scans.append(s)
+            n_points.append(len(s.xyz))
 
-    # truth: stations
-    rows = []
-    for i, T in enumerate(T_w):
-        M = T_out @ T
-        roll, pitch = roll_pitch_deg(M)
-        rows.append([f"station_{i + 1:02d}", files[i], float(M[0, 3]), float(M[1, 3]), float(M[2, 3]),
-                     yaw_deg(M), roll, pitch, *[float(v) for v in M.ravel()]])
-    write_text(out / "truth_stations.csv", _csv(
-        ["station", "file", "x", "y", "z", "yaw_deg", "roll_deg", "pitch_deg"]
-        + [f"m{r}{c}" for r in range(4) for c in range(4)], rows))
+            advance(1)
+    with step("Writing the truth"):
+        # truth: stations
+        rows = []
+        for i, T in enumerate(T_w):
+            M = T_out @ T
+            roll, pitch = roll_pitch_deg(M)
+            rows.append([f"station_{i + 1:02d}", files[i], float(M[0, 3]), float(M[1, 3]), float(M[2, 3]),
+                         yaw_deg(M), roll, pitch, *[float(v) for v in M.ravel()]])
+        write_text(out / "truth_stations.csv", _csv(
+            ["station", "file", "x", "y", "z", "yaw_deg", "roll_deg", "pitch_deg"]
+            + [f"m{r}{c}" for r in range(4) for c in range(4)], rows))
 
-    # truth: trees (and which stations saw them)
-    vis = visibility(stand, terrain, scans, T_w)
-    R_out, t_out = T_out[:3, :3], T_out[:3, 3]
-    belt = (opt.belt_length_m / 2, opt.belt_width_m / 2)
-    tree_rows = []
-    for t in stand.trees:
-        p = R_out @ np.array([t.x, t.y, t.z_ground]) + t_out
-        top_vis = bool(vis["top"].get(t.tree_id, 0) >= 3)
-        tree_rows.append([t.tree_id, float(p[0]), float(p[1]), float(p[2]), t.dbh_cm, t.height_m, t.crown_base_m,
-                          t.volume_m3(), t.lean_deg, int(top_vis), int(t.in_plot),
-                          int(abs(t.x) <= belt[0] and abs(t.y) <= belt[1]), t.field_tree, int(t.height_measured),
-                          t.axis_ratio, t.bark_m * 1000, t.crown_radius_m, float(t.x), float(t.y)])
-    write_text(out / "truth_trees.csv", _csv(
-        ["tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "crown_base_m", "volume_m3", "lean_deg",
-         "top_visible", "in_plot", "in_belt", "field_tree", "height_measured", "axis_ratio", "bark_mm",
-         "crown_radius_m", "x_world", "y_world"], tree_rows))
-    sap_rows = []
-    for s in stand.saplings:
-        p = R_out @ np.array([s.x, s.y, s.z_ground]) + t_out
-        sap_rows.append([s.tree_id, float(p[0]), float(p[1]), float(p[2]), s.dbh_cm, s.height_m, s.lean_deg,
-                         int(s.in_plot)])
-    write_text(out / "truth_saplings.csv", _csv(
-        ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], sap_rows))
-    write_text(out / "truth_visibility.csv", _csv(
-        ["tree_id", "station", "distance_m", "n_stem_points", "n_points_bh", "arc_deg_bh"], vis["rows"]))
+        # truth: trees (and which stations saw them)
+        vis = visibility(stand, terrain, scans, T_w)
+        R_out, t_out = T_out[:3, :3], T_out[:3, 3]
+        belt = (opt.belt_length_m / 2, opt.belt_width_m / 2)
+        tree_rows = []
+        for t in stand.trees:
+            p = R_out @ np.array([t.x, t.y, t.z_ground]) + t_out
+            top_vis = bool(vis["top"].get(t.tree_id, 0) >= 3)
+            tree_rows.append([t.tree_id, float(p[0]), float(p[1]), float(p[2]), t.dbh_cm, t.height_m, t.crown_base_m,
+                              t.volume_m3(), t.lean_deg, int(top_vis), int(t.in_plot),
+                              int(abs(t.x) <= belt[0] and abs(t.y) <= belt[1]), t.field_tree, int(t.height_measured),
+                              t.axis_ratio, t.bark_m * 1000, t.crown_radius_m, float(t.x), float(t.y)])
+        write_text(out / "truth_trees.csv", _csv(
+            ["tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "crown_base_m", "volume_m3", "lean_deg",
+             "top_visible", "in_plot", "in_belt", "field_tree", "height_measured", "axis_ratio", "bark_mm",
+             "crown_radius_m", "x_world", "y_world"], tree_rows))
+        sap_rows = []
+        for s in stand.saplings:
+            p = R_out @ np.array([s.x, s.y, s.z_ground]) + t_out
+            sap_rows.append([s.tree_id, float(p[0]), float(p[1]), float(p[2]), s.dbh_cm, s.height_m, s.lean_deg,
+                             int(s.in_plot)])
+        write_text(out / "truth_saplings.csv", _csv(
+            ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], sap_rows))
+        write_text(out / "truth_visibility.csv", _csv(
+            ["tree_id", "station", "distance_m", "n_stem_points", "n_points_bh", "arc_deg_bh"], vis["rows"]))
 
-    # truth: ground (the world raster and the map into the output frame; sample points too)
-    g = np.arange(-half + 1, half - 1, 0.5)
-    gx, gy = np.meshgrid(g, g)
-    gxy = np.column_stack([gx.ravel(), gy.ravel()])
-    near = np.min(np.hypot(gxy[:, None, 0] - st_xy[None, :, 0], gxy[:, None, 1] - st_xy[None, :, 1]), axis=1)
-    gxy = gxy[near <= opt.max_range_m]
-    gp = np.column_stack([gxy, terrain.z_smooth_at(gxy)]) @ R_out.T + t_out
-    with atomic_path(out / "truth_ground.npz") as tmp:
-        with open(tmp, "wb") as f:
-            # the surface as smooth ground + micro-relief/litter in whole millimetres (compact)
-            relief = np.clip(np.round((terrain.z - terrain.z_smooth) * 1000), -127, 127).astype(np.int8)
-            np.savez_compressed(f, waves=terrain.waves, relief_mm=relief,
-                                x0=terrain.x0, y0=terrain.y0, dx=terrain.dx, slope_deg=slope,
-                                T_world_to_out=T_out, xyz_smooth=gp)
+        # truth: ground (the world raster and the map into the output frame; sample points too)
+        g = np.arange(-half + 1, half - 1, 0.5)
+        gx, gy = np.meshgrid(g, g)
+        gxy = np.column_stack([gx.ravel(), gy.ravel()])
+        near = np.min(np.hypot(gxy[:, None, 0] - st_xy[None, :, 0], gxy[:, None, 1] - st_xy[None, :, 1]), axis=1)
+        gxy = gxy[near <= opt.max_range_m]
+        gp = np.column_stack([gxy, terrain.z_smooth_at(gxy)]) @ R_out.T + t_out
+        with atomic_path(out / "truth_ground.npz") as tmp:
+            with open(tmp, "wb") as f:
+                # the surface as smooth ground + micro-relief/litter in whole millimetres (compact)
+                relief = np.clip(np.round((terrain.z - terrain.z_smooth) * 1000), -127, 127).astype(np.int8)
+                np.savez_compressed(f, waves=terrain.waves, relief_mm=relief,
+                                    x0=terrain.x0, y0=terrain.y0, dx=terrain.dx, slope_deg=slope,
+                                    T_world_to_out=T_out, xyz_smooth=gp)
 
     elapsed = time.time() - t_start
     summary = {
