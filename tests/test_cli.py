@@ -130,3 +130,22 @@ def test_crs_option_is_written_and_a_bad_one_named(tmp_path):
     utm = pyproj.CRS.from_epsg(32632)
     assert pyproj.CRS.from_user_input(pyogrio.read_info(out / "trees.gpkg")["crs"]).equals(utm)
     assert laspy.read(out / "cloud.laz").header.parse_crs().equals(utm)
+
+
+def test_plot_polygon_crops_and_sets_the_area(tmp_path):
+    """--plot FILE: only the stems inside the polygon, the plot area is the polygon's."""
+    import json
+
+    from conftest import REAL_LAZ
+
+    poly = tmp_path / "plot.csv"
+    poly.write_text("x,y\n-1,-1\n5,-1\n5,5\n-1,5\n")
+    out = tmp_path / "o"
+    r = run("inventory", REAL_LAZ, "-o", out, "--plot", poly, "--quiet")
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "summary.json").read_text())
+    assert s["plot"]["area_m2"] == 36.0 and s["area_method"] == "plot polygon"
+    rows = (out / "trees.csv").read_text().splitlines()[1:]
+    xy = [tuple(float(v) for v in row.split(",")[1:3]) for row in rows]
+    assert 3 <= len(xy) <= 6 and all(-1.2 <= x <= 5.2 and -1.2 <= y <= 5.2 for x, y in xy)
+    one_line_error(run("inventory", REAL_LAZ, "-o", tmp_path / "p", "--plot", poly, "--plot-radius", "5"), "--plot")

@@ -111,6 +111,9 @@ def inventory(
     config: Optional[Path] = ConfigOpt,
     plot_radius: Optional[float] = typer.Option(None, "--plot-radius", help="crop to a circular plot of this radius, m (default: no crop; area = scanned ground)"),
     plot_centre: Optional[str] = typer.Option(None, "--plot-centre", help="plot centre X,Y in the output frame, m (default: median of the points)"),
+    plot_polygon: Optional[Path] = typer.Option(None, "--plot", help="crop to a plot polygon: a CSV of x,y vertices or a GeoJSON Polygon, in the output frame, m (instead of --plot-radius)"),
+    trajectory: Optional[Path] = typer.Option(None, "--trajectory", help="TUM trajectory of a mobile map's sensor (t x y z qx qy qz qw; the map's gps_time on the same clock): the range to each stem for the beam-divergence correction"),
+    divergence_mrad: Optional[float] = typer.Option(None, "--divergence-mrad", min=0.0, max=50.0, help="beam divergence of the sensor, mrad (VLP-16: 3; default: the config's, 0 = no correction); needs --trajectory"),
     reference: Optional[Path] = typer.Option(None, "--reference", help="field tally CSV to evaluate against (adds the evaluation to the report)"),
     crs: Optional[str] = typer.Option(None, "--crs", help="CRS of the input coordinates, e.g. EPSG:32632 (default: the files' own, if any; else a local frame in metres); written into trees.gpkg, trees.geojson and cloud.laz"),
     force: bool = ForceOpt,
@@ -121,10 +124,20 @@ def inventory(
     def body():
         from .pipeline import Plot, inventory as run
         cfg = _config(config)
-        plot = Plot(_centre(plot_centre), plot_radius) if plot_radius is not None else None
         if plot_radius is not None and plot_radius <= 0:
             raise StemmapError("--plot-radius must be positive (metres)")
-        res = run(list(paths), out_dir, cfg, force=force, quiet=quiet, plot=plot, reference=reference, crs=crs)
+        if plot_polygon is not None and plot_radius is not None:
+            raise StemmapError("--plot (a polygon) and --plot-radius (a circle): give one of them")
+        plot = None
+        if plot_polygon is not None:
+            from .plot import read_polygon
+            plot = Plot(polygon=read_polygon(plot_polygon))
+        elif plot_radius is not None:
+            plot = Plot(_centre(plot_centre), plot_radius)
+        if divergence_mrad is not None:
+            cfg.measure.divergence_mrad = divergence_mrad
+        res = run(list(paths), out_dir, cfg, force=force, quiet=quiet, plot=plot, reference=reference, crs=crs,
+                  trajectory=trajectory)
         p = res.summary["plot"]
         out.print(f"{res.summary['n_trees']} trees, {p['stems_per_ha']:.0f} stems/ha, "
                   f"basal area {p['basal_area_m2_per_ha']:.1f} m²/ha", highlight=False)

@@ -15,7 +15,9 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import StemmapError
 
@@ -25,7 +27,10 @@ class _Section(BaseModel):
 
 
 class TerrainConfig(_Section):
-    """Slope ground: grid minima, robust filtering, Delaunay surface (terrain.py)."""
+    """Slope ground: grid minima, robust filtering, Delaunay surface (terrain.py); or the
+    handheld-MLS reference's single RANSAC plane."""
+    method: Literal["model", "ransac-plane"] = Field("model", description="ground: 'model' (the terrain model: TIN of robust grid minima, for uneven and sloped ground) or 'ransac-plane' (one RANSAC plane through the grid minima, the handheld-MLS reference's ground removal)")
+    plane_threshold_m: float = Field(0.15, gt=0, description="ransac-plane: grid minima within this distance of a plane hypothesis are its inliers, m")
     cell_size_m: float = Field(0.0, ge=0, description="grid cell for ground minima, m (0 = auto from density)")
     max_slope_deg: float = Field(50.0, gt=0, lt=90, description="steepest ground accepted between neighbouring cells, degrees")
     outlier_m: float = Field(0.3, gt=0, description="a cell minimum this far off the local ground surface is rejected, m")
@@ -55,6 +60,21 @@ class MeasureConfig(_Section):
     track_step_m: float = Field(0.25, gt=0, description="vertical spacing of the thin slices that follow the stem axis, m")
     crown_gap_m: float = Field(0.15, gt=0, description="crown base: points farther than this beyond the stem surface count as branches/crown, m")
     crown_fraction: float = Field(0.5, gt=0, lt=1, description="crown base: the branch fraction of a slice's points that marks the crown, 0..1")
+    reference_slices_m: list[list[float]] = Field(  # (lists, not tuples: `stemmap config` prints TOML)
+        [[1.0, 1.1], [1.1, 1.2], [1.2, 1.4]],
+        description="reference (handheld-MLS) method: pass-through slices (from, to) above the local ground, m; each tree's DBH from the slice with the highest credibility (stems/reference.py)")
+    reference_threshold_m: float = Field(0.0, ge=0, description="reference method: RANSAC circle inlier distance, m (0 = auto: 2.5 × the stem's DBH fit residual, from 0.01 m up to the stem's inlier band from the point spacing)")
+    divergence_mrad: float = Field(0.0, ge=0, description="full beam divergence of the scanner for the reference DBH's footprint correction, mrad (VLP-16: 3; 0 = no correction; needs the trajectory)")
+    divergence_model: Literal["fringe", "nearest"] = Field("fringe", description="footprint correction model (stems/footprint.py): 'fringe' (only beams whose centre misses the stem but whose footprint touches it return the stem: the outer k × range × divergence / 2 of every view's silhouette is left out) or 'nearest' (every return is the nearest surface in the footprint: each point moved back radially)")
+    divergence_k: float = Field(1.0, ge=0, description="footprint correction: the footprint's half-width as k × range × divergence / 2 (1 = the 1/e² half-width), dimensionless")
+
+    @field_validator("reference_slices_m")
+    @classmethod
+    def _slices(cls, v):
+        for q in v:
+            if len(q) != 2 or not 0 <= q[0] < q[1]:
+                raise ValueError(f"slice {q}: needs [from, to] with 0 <= from < to (m)")
+        return v
 
 
 class RegisterConfig(_Section):

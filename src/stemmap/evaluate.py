@@ -14,6 +14,11 @@ The steps follow the way TLS inventories are checked against field data:
 4. **Score**: detection (matched reference trees / reference trees), commission (unmatched
    detections / detections), DBH, position, height, crown-base and volume errors, and the
    per-tree table foresters publish.
+5. **Reference slices** (the handheld-MLS reference method's statistics, for the trees.csv
+   columns of :mod:`.stems.reference`): for each slice interval and for the chosen slice, over
+   the matched trees with that DBH: mean and variance of the absolute error, mean and
+   variance of the relative error (|error| / reference DBH, %), RMSE, and Pearson's
+   correlation between the credibility and the absolute error (``slice_stats``).
 
 Only reference trees with DBH ≥ ``min_dbh_cm`` (and, with ``max_distance_m``, within that
 distance of a station) are *targets*; only detections passing the same filters are *counted*.
@@ -31,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError, StemmapError
-from .inventory import TREE_COLUMNS, Tree, read_trees_csv
+from .inventory import TREE_COLUMNS, Tree, parse_slice_column, read_trees_csv
 
 # Accepted column names (lower case) → canonical field; the first name found wins.
 _ALIASES = {
@@ -60,6 +65,9 @@ class TreeSet:
     n_points: np.ndarray | None = None
     fit_rmse_cm: np.ndarray | None = None
     source: str = ""
+    # the reference method's DBH (cm) and credibility per slice (from_m, to_m), and of the
+    # chosen slice under the key None; empty when the trees have none
+    slices: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -68,7 +76,8 @@ class TreeSet:
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
         return TreeSet([self.ids[i] for i in np.asarray(idx, int)], self.xy[idx], self.dbh_cm[idx],
                        self.height_m[idx], self.crown_base_m[idx], self.volume_m3[idx],
-                       pick(self.top_visible), pick(self.n_points), pick(self.fit_rmse_cm), self.source)
+                       pick(self.top_visible), pick(self.n_points), pick(self.fit_rmse_cm), self.source,
+                       {k: (d[idx], c[idx]) for k, (d, c) in self.slices.items()})
 
 
 # ---------------------------------------------------------------------------------------- read
@@ -194,7 +203,13 @@ def trees_from_rows(rows: list[dict]) -> list[Tree]:
         kw.setdefault("z_ground", 0.0)
         if kw["z_ground"] is None:
             kw["z_ground"] = float("nan")
-        out.append(Tree(**kw))
+        t = Tree(**kw)
+        for name, v in r.items():
+            key = parse_slice_column(name)
+            if key is not None:
+                dbh, cred = t.slices.get(key[1:], (None, None))
+                t.slices[key[1:]] = (v, cred) if key[0] == "dbh" else (dbh, v)
+        out.append(t)
     return out
 
 
@@ -231,6 +246,12 @@ def tree_set(trees, offset=None) -> TreeSet:
     trees = [t if isinstance(t, Tree) else trees_from_rows([t])[0] for t in trees]
     f = lambda name: np.array([np.nan if getattr(t, name) is None else getattr(t, name) for t in trees], float)  # noqa: E731
     has_top = any(t.top_visible is not None for t in trees)
+    slices = {}
+    for key in dict.fromkeys(k for t in trees for k in getattr(t, "slices", {})):
+        v = [getattr(t, "slices", {}).get(key, (None, None)) for t in trees]
+        slices[key] = tuple(np.array([np.nan if a[j] is None else a[j] for a in v], float) for j in (0, 1))
+    if any(t.slice_dbh_cm is not None for t in trees):
+        slices[None] = (f("slice_dbh_cm"), f("credibility"))
     return TreeSet(
         ids=[str(t.tree_id) for t in trees],
         xy=np.array([[t.x, t.y] for t in trees], float).reshape(-1, 2)
@@ -239,7 +260,7 @@ def tree_set(trees, offset=None) -> TreeSet:
         volume_m3=f("volume_m3"),
         top_visible=np.array([bool(t.top_visible) for t in trees]) if has_top else None,
         n_points=np.array([t.n_points for t in trees], float), fit_rmse_cm=f("fit_rmse_cm"),
-        source=source)
+        source=source, slices=slices)
 
 
 def read_station_xy(stations) -> np.ndarray:
@@ -460,7 +481,55 @@ def error_stats(measured: np.ndarray, reference: np.ndarray) -> ErrorStats:
 EVALUATION_COLUMNS = [
     "status", "ref_id", "tree_id", "dbh_ref_cm", "dbh_cm", "error_cm", "error_pct", "fit_rmse_cm",
     "n_points", "distance_m", "height_ref_m", "height_m", "crown_base_ref_m", "crown_base_m",
-    "x_ref", "y_ref", "x", "y"]
+    "x_ref", "y_ref", "x", "y", "slice_dbh_cm", "slice_error_cm", "credibility"]
+
+
+@dataclass
+class SliceStats:
+    """Step 5: errors of the reference method's DBH of one slice interval (``lo``–``hi`` m; both
+    None for the chosen slice) over the matched trees with that DBH. Variances are sample
+    variances (n − 1); the relative error is |error| / reference DBH in %; ``r_credibility``:
+    Pearson's correlation between the credibility and the absolute error (None below 3 trees
+    or without spread)."""
+    lo: float | None
+    hi: float | None
+    n: int
+    bias: float
+    abs_mean: float
+    abs_var: float
+    rel_mean_pct: float
+    rel_var_pct2: float
+    rmse: float
+    r_credibility: float
+
+    def to_dict(self) -> dict:
+        m = lambda v: f"{v:.2f}".rstrip("0") + ("0" if f"{v:.2f}".rstrip("0").endswith(".") else "")  # noqa: E731
+        label = "chosen" if self.lo is None else f"{m(self.lo)}-{m(self.hi)}"  # e.g. "1.0-1.1"
+        return {"slice": label, "from_m": self.lo, "to_m": self.hi, "n": self.n, "bias_cm": _num(self.bias),
+                "abs_error_mean_cm": _num(self.abs_mean), "abs_error_var_cm2": _num(self.abs_var),
+                "rel_error_mean_pct": _num(self.rel_mean_pct), "rel_error_var_pct2": _num(self.rel_var_pct2),
+                "rmse_cm": _num(self.rmse), "credibility_abs_error_r": _num(self.r_credibility)}
+
+
+def slice_stats(measured: np.ndarray, reference: np.ndarray, credibility: np.ndarray,
+                lo: float | None = None, hi: float | None = None) -> SliceStats:
+    """Step 5 for one slice (see ``SliceStats``), over the pairs where both DBHs are known."""
+    m, r, c = (np.asarray(a, float) for a in (measured, reference, credibility))
+    ok = np.isfinite(m) & np.isfinite(r) & (r > 0)
+    e = m[ok] - r[ok]
+    n = int(len(e))
+    if not n:
+        return SliceStats(lo, hi, 0, *(math.nan,) * 7)
+    a = np.abs(e)
+    rel = 100.0 * a / r[ok]
+    var = (lambda x: float(np.var(x, ddof=1)) if n > 1 else math.nan)  # noqa: E731
+    cc, aa = c[ok], a
+    has = np.isfinite(cc)
+    corr = math.nan
+    if has.sum() >= 3 and np.ptp(cc[has]) > 0 and np.ptp(aa[has]) > 0:
+        corr = float(np.corrcoef(cc[has], aa[has])[0, 1])
+    return SliceStats(lo, hi, n, float(e.mean()), float(a.mean()), var(a), float(rel.mean()), var(rel),
+                      float(np.sqrt(np.mean(e ** 2))), corr)
 
 
 @dataclass
@@ -491,6 +560,7 @@ class Evaluation:
     reference_source: str = ""
     trees_source: str = ""
     warnings: list[str] = field(default_factory=list)
+    slices: list[SliceStats] = field(default_factory=list)  # step 5: per slice, then the chosen one
 
     def summary(self) -> dict:
         """The evaluation.json dict (for summary.json)."""
@@ -517,6 +587,7 @@ class Evaluation:
             d |= self.height_top_visible.to_dict("height_top_visible", "m")
         d |= self.crown_base.to_dict("crown_base", "m")
         d |= self.volume.to_dict("volume", "m3")
+        d["reference_slices"] = [q.to_dict() for q in self.slices]
         d["alignment"] = None if self.alignment is None else self.alignment.to_dict()
         d["omitted_ref_ids"] = [r["ref_id"] for r in self.rows if r["status"] == "omission"]
         d["commission_tree_ids"] = [r["tree_id"] for r in self.rows if r["status"] == "commission"]
@@ -615,7 +686,11 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
                 "distance_m": _num(d), "height_ref_m": val(ref.height_m, r), "height_m": val(det.height_m, t),
                 "crown_base_ref_m": val(ref.crown_base_m, r), "crown_base_m": val(det.crown_base_m, t),
                 "x_ref": val(ref.xy[:, 0], r), "y_ref": val(ref.xy[:, 1], r),
-                "x": val(det_xy[:, 0], t), "y": val(det_xy[:, 1], t)}
+                "x": val(det_xy[:, 0], t), "y": val(det_xy[:, 1], t),
+                "slice_dbh_cm": val(chosen[0], t), "credibility": val(chosen[1], t),
+                "slice_error_cm": None if dr is None or val(chosen[0], t) is None else val(chosen[0], t) - dr}
+
+    chosen = det.slices.get(None, (None, None))
 
     rows = [row("matched", r, t, d) for t, r, d in zip(mi, mj, md)]
     rows += [row("omission", r, -1) for r in omitted]
@@ -643,7 +718,9 @@ def evaluate(trees, reference, *, plot: str | int | None = None, min_dbh_cm: flo
         crown_base=error_stats(det.crown_base_m[mi], ref.crown_base_m[mj]),
         volume=error_stats(det.volume_m3[mi], ref.volume_m3[mj]),
         rows=rows, settings=settings, alignment=alignment, reference_source=ref.source,
-        trees_source=det.source, warnings=warnings)
+        trees_source=det.source, warnings=warnings,
+        slices=[slice_stats(d[mi], ref.dbh_cm[mj], c[mi], *((None, None) if k is None else k))
+                for k, (d, c) in sorted(det.slices.items(), key=lambda kv: (kv[0] is None, kv[0] or (0, 0)))])
 
 
 # -------------------------------------------------------------------------------------- write

@@ -30,11 +30,25 @@ CLASS_GROUND, CLASS_LOW, CLASS_MEDIUM, CLASS_HIGH, CLASS_STEM = 2, 3, 4, 5, 64
 
 @dataclass
 class Plot:
-    """Optional plot crop: a circle (centre, radius in m) in the output frame."""
+    """Optional plot crop in the output frame: a circle (centre, radius in m) or a polygon
+    (``plot.PlotPolygon``)."""
     centre: tuple[float, float] | None = None
     radius_m: float | None = None
+    polygon: object | None = None
+
+    @property
+    def crops(self) -> bool:
+        return self.radius_m is not None or self.polygon is not None
+
+    @property
+    def area_m2(self) -> float | None:
+        if self.polygon is not None:
+            return self.polygon.area_m2
+        return np.pi * self.radius_m ** 2 if self.radius_m is not None else None
 
     def mask(self, cloud: Cloud) -> np.ndarray:
+        if self.polygon is not None:
+            return self.polygon.contains(cloud.xyz, offset=cloud.offset)
         if self.radius_m is None:
             return np.ones(len(cloud), bool)
         xy = cloud.absolute[:, :2]
@@ -134,11 +148,14 @@ def run_info(paths, cfg: Config, steps: Steps, t0: float) -> dict:
 
 def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False, quiet: bool = False,
               plot: Plot | None = None, reference: Path | None = None, write_report: bool = True,
-              crs: str | None = None) -> Result:
+              crs: str | None = None, trajectory: Path | None = None) -> Result:
     """The whole inventory of one plot: stations → registered cloud → trees and outputs.
-    ``crs``: the CRS of the input coordinates (overrides the files' own)."""
+    ``crs``: the CRS of the input coordinates (overrides the files' own); ``trajectory``: the
+    sensor's TUM trajectory of a mobile map (with the points' gps_time: the range to each
+    stem, for the beam-divergence correction of the reference slices)."""
     from .stems.detect import detect_stems
     from .stems.measure import measure_stems
+    from .stems.reference import footprint_summary
 
     t0 = time.time()
     crs = parse_crs(crs) if crs else None
@@ -156,15 +173,19 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 reg, cloud = register(clouds, cfg, steps)
             else:
                 cloud = clouds[0]
-            if plot is not None and plot.radius_m is not None:
+            if plot is not None and plot.crops:
                 cloud = cloud.subset(plot.mask(cloud))
                 if len(cloud) == 0:
                     raise StemmapError("the plot crop contains no points")
+            traj = None
+            if trajectory is not None:
+                from .stems.footprint import read_tum
+                traj = read_tum(trajectory).shifted(cloud.offset)
             xyz = cloud.xyz
             with steps.step("Fitting the ground"):
                 # the column index of the measurement and the scanned area need x, y only: both
                 # are computed beside the ground fit
-                columns = Background(_columns_and_area, xyz, bool(plot and plot.radius_m))
+                columns = Background(_columns_and_area, xyz, bool(plot and plot.crops))
                 ground = fit_ground(xyz, cfg.terrain)
                 hag = ground.height_above(xyz)
                 index, scanned = columns.result()  # (ready before the detection forks its workers)
@@ -175,11 +196,12 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 with steps.step("Measuring stems", total=len(candidates)) as advance:
                     trees = measure_stems(xyz, ground, candidates, cfg, hag=hag, seed=cfg.seed, progress=advance,
                                           intensity=cloud.attrs.get("intensity"),
-                                          source=cloud.attrs.get("point_source_id"), index=index)
+                                          source=cloud.attrs.get("point_source_id"), index=index,
+                                          gps_time=cloud.attrs.get("gps_time"), trajectory=traj)
             except NoTreesError as exc:
                 raise NoTreesError(f"{where}: no trees found: {exc}") from None
-            if plot and plot.radius_m:
-                area, area_method = np.pi * plot.radius_m ** 2, "plot circle"
+            if plot and plot.crops:
+                area, area_method = plot.area_m2, "plot polygon" if plot.polygon is not None else "plot circle"
             else:
                 area = min(stand_area_m2(trees), scanned)
                 area_method = "convex hull of the stems widened by half the stem spacing"
@@ -188,6 +210,9 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 "diameter_classes": diameter_classes(trees, 5.0, area),
                 "inputs": [str(p) for p in paths], "offset": cloud.offset.tolist(),
                 "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs, "area_method": area_method,
+                "footprint_correction": footprint_summary(cfg.measure.divergence_mrad, cfg.measure.divergence_k,
+                                                          cfg.measure.divergence_model, cloud.attrs.get("gps_time"),
+                                                          traj),
             }
             rows = None
             if reg is not None:

@@ -4,6 +4,10 @@ a Delaunay (TIN) surface through the surviving minima, and height above ground f
 The TIN is sampled once onto a fine raster so that heights of millions of points are a
 bilinear lookup; outside the TIN's hull the surface continues as a robust plane plus the
 residual of the nearest ground point.
+
+``method = "ransac-plane"`` (the handheld-MLS reference's ground removal) fits one RANSAC
+plane through the grid minima instead (``PlaneGround``: a GroundModel whose heights are the
+plane's everywhere), for comparison on flat ground; the terrain model stays the default.
 """
 from __future__ import annotations
 
@@ -234,10 +238,90 @@ def _surface(xyz: np.ndarray, pts: np.ndarray, cell: float) -> GroundModel:
     return model
 
 
+@dataclass
+class PlaneGround(GroundModel):
+    """A single plane z = a x + b y + c as a GroundModel (``method = "ransac-plane"``): the
+    raster and the points are kept for the callers that read them; heights are the plane's."""
+
+    def z_at(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.atleast_2d(np.asarray(xy, float))[:, :2]
+        a, b, c = self.plane
+        return a * xy[:, 0] + b * xy[:, 1] + c
+
+
+def ransac_plane(pts: np.ndarray, threshold: float, rng: np.random.Generator,
+                 iterations: int = 500) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC plane z = a x + b y + c through ``pts`` (N, 3): 3-point hypotheses (vectorised),
+    the one with most points within ``threshold`` (vertical distance), least squares on its
+    inliers. Returns ((a, b, c), inlier mask)."""
+    n = len(pts)
+    idx = rng.integers(0, n, (iterations, 3))
+    p0, p1, p2 = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    nrm = np.cross(p1 - p0, p2 - p0)
+    ok = np.abs(nrm[:, 2]) > 1e-9 * np.maximum(np.linalg.norm(nrm, axis=1), 1e-12)
+    nrm, p0 = nrm[ok], p0[ok]
+    if not len(nrm):
+        return _robust_plane(pts), np.ones(n, bool)
+    a, b = -nrm[:, 0] / nrm[:, 2], -nrm[:, 1] / nrm[:, 2]
+    c = p0[:, 2] - a * p0[:, 0] - b * p0[:, 1]
+    best, best_n = 0, -1
+    for s in range(0, len(a), 64):  # chunks bound the (hypotheses × points) arrays
+        e = pts[None, :, 2] - (a[s:s + 64, None] * pts[None, :, 0] + b[s:s + 64, None] * pts[None, :, 1]
+                               + c[s:s + 64, None])
+        cnt = np.count_nonzero(np.abs(e) <= threshold, axis=1)
+        j = int(cnt.argmax())
+        if cnt[j] > best_n:
+            best, best_n = s + j, int(cnt[j])
+    inl = np.abs(pts[:, 2] - (a[best] * pts[:, 0] + b[best] * pts[:, 1] + c[best])) <= threshold
+    A = np.column_stack([pts[inl, 0], pts[inl, 1], np.ones(int(inl.sum()))])
+    coef, *_ = np.linalg.lstsq(A, pts[inl, 2], rcond=None)
+    inl = np.abs(pts[:, 2] - _design(pts) @ coef) <= threshold
+    return coef, inl
+
+
+def _design(pts: np.ndarray) -> np.ndarray:
+    """The plane's design matrix [x, y, 1]."""
+    return np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
+
+
+def fit_ground_plane(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> PlaneGround:
+    """The reference's ground: a RANSAC plane (``ransac_plane``, inliers within
+    ``plane_threshold_m``) through the grid minima (the lowest return of each cell: the ground,
+    not the crowns), then moved to the mean of the returns within ``refine_band_m`` of it (a
+    minimum sits in the low tail of the range noise)."""
+    cfg = cfg or TerrainConfig()
+    xyz = np.asarray(xyz, float)
+    if len(xyz) < 10:
+        raise StemmapError("too few points to model the ground")
+    if len(xyz) > cfg.fit_points:
+        xyz = np.take(xyz, np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False), axis=0)
+    cell = cfg.cell_size_m or auto_cell_size(xyz)
+    minima = grid_minima(xyz, cell)
+    if len(minima) < 3:
+        raise StemmapError("too few ground cells to fit a plane")
+    coef, inl = ransac_plane(minima, cfg.plane_threshold_m, np.random.default_rng(0))
+    if cfg.refine_band_m > 0:
+        r = xyz[:, 2] - _design(xyz) @ coef
+        near = np.abs(r) <= cfg.refine_band_m
+        if near.any():
+            coef = coef + np.array([0.0, 0.0, float(r[near].mean())])
+    lo = np.array([xyz[:, 0].min(), xyz[:, 1].min()])
+    hi = np.array([xyz[:, 0].max(), xyz[:, 1].max()])
+    nx, ny = (np.ceil((hi - lo) / cell).astype(int) + 2)
+    gx, gy = np.meshgrid(lo[0] + cell * np.arange(nx), lo[1] + cell * np.arange(ny), indexing="ij")
+    grid = coef[0] * gx + coef[1] * gy + coef[2]
+    pts = minima[inl].copy()
+    pts[:, 2] = _design(pts) @ coef
+    return PlaneGround(pts, lo, cell, grid, np.asarray(coef, float), cell)
+
+
 def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> GroundModel:
     """Slope ground: grid minima (1), robust rejection (2), Delaunay surface (3), refinement
-    of the vertices to the centre of the ground returns (4)."""
+    of the vertices to the centre of the ground returns (4). With ``cfg.method =
+    "ransac-plane"``: ``fit_ground_plane``."""
     cfg = cfg or TerrainConfig()
+    if cfg.method == "ransac-plane":
+        return fit_ground_plane(xyz, cfg)
     xyz = np.asarray(xyz, float)
     if len(xyz) < 10:
         raise StemmapError("too few points to model the ground")

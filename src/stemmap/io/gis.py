@@ -10,12 +10,12 @@ from __future__ import annotations
 import json
 import math
 import struct
-from dataclasses import asdict, fields
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
-from ..inventory import Tree
+from ..inventory import Tree, tree_records
 from .atomic import atomic_path
 
 LAYER = "trees"
@@ -31,17 +31,14 @@ def _missing(v) -> bool:
 
 
 def _columns(trees: list[Tree], offset: np.ndarray | None):
-    """Names, arrays and NULL masks of the trees.csv columns (offset added to x, y, z_ground)."""
-    off = np.zeros(3) if offset is None else np.asarray(offset, float)
-    rows = [asdict(t) for t in trees]
-    for d in rows:
-        for k, name in enumerate(("x", "y", "z_ground")):
-            if d[name] is not None:
-                d[name] += off[k]
-    names, data, masks = [], [], []
-    for f in fields(Tree):
-        kind = str(f.type).split("|")[0].strip()  # "int", "float" or "bool" (string annotations)
-        values = [d[f.name] for d in rows]
+    """Names, arrays and NULL masks of the trees.csv columns (``inventory.tree_records``:
+    offset added to x, y, z_ground; the per-slice columns too)."""
+    names, rows = tree_records(trees, offset)
+    kinds = {f.name: str(f.type).split("|")[0].strip() for f in fields(Tree)}  # "int", "float", "bool"
+    data, masks = [], []
+    for name in names:
+        kind = kinds.get(name, "float")
+        values = [d.get(name) for d in rows]
         mask = np.array([_missing(v) for v in values], bool)
         if kind == "bool":
             col = np.array([bool(v) and not m for v, m in zip(values, mask)], bool)
@@ -50,7 +47,6 @@ def _columns(trees: list[Tree], offset: np.ndarray | None):
         else:  # trees.csv's 4 decimals, so that all outputs hold the same numbers
             col = np.array([math.nan if m else float(f"{float(v):.4f}")
                             for v, m in zip(values, mask)], np.float64)
-        names.append(f.name)
         data.append(col)
         masks.append(mask if mask.any() else None)
     return names, data, masks

@@ -46,7 +46,8 @@ TREE_TABLE = [  # Tree attribute, header with unit, decimals
     ("dbh_cm", "DBH (cm)", 1), ("height_m", "Height (m)", 1), ("crown_base_m", "Crown base (m)", 1),
     ("volume_m3", "Volume (m³)", 3), ("lean_deg", "Lean (°)", 1), ("arc_deg", "Arc coverage (°)", 0),
     ("n_points", "Points", 0), ("fit_rmse_cm", "Fit RMSE (cm)", 2), ("quality", "Quality (0–1)", 2),
-    ("top_visible", "Top visible", None),
+    ("top_visible", "Top visible", None), ("slice_dbh_cm", "Reference-slice DBH (cm)", 1),
+    ("credibility", "Credibility (0–1)", 2),
 ]
 
 EVAL_TABLE = [
@@ -510,6 +511,23 @@ def _cloud_section(cloud_sample, trees: list[Tree], hag) -> str:
             'Drag to rotate, shift-drag or right-drag to pan, scroll to zoom, double-click to reset.</p></section>')
 
 
+def _slices_table(ev) -> str:
+    """The reference method's DBH errors per slice interval (evaluate's step 5), if any."""
+    rows = [q.to_dict() for q in getattr(ev, "slices", []) if q.n]
+    if not rows:
+        return ""
+    for r in rows:
+        r["slice"] = "chosen (highest credibility)" if r["from_m"] is None else f"{r['from_m']:g}–{r['to_m']:g} m"
+    cols = [("slice", "Slice", None), ("n", "Pairs", 0), ("abs_error_mean_cm", "Mean |error| (cm)", 2),
+            ("abs_error_var_cm2", "Variance |error| (cm²)", 2), ("rel_error_mean_pct", "Mean relative error (%)", 1),
+            ("rel_error_var_pct2", "Variance relative error (%²)", 1), ("rmse_cm", "RMSE (cm)", 2),
+            ("bias_cm", "Bias (cm)", 2), ("credibility_abs_error_r", "r(credibility, |error|)", 2)]
+    return ("<h3>Reference method (pass-through slices, RANSAC circles) per slice</h3>"
+            + _table(cols, rows, sortable=False)
+            + '<p class="note">The handheld-MLS reference DBH beside the default one (which the figures above '
+              'use); relative error = |error| / reference DBH.</p>')
+
+
 def _evaluation_section(ev) -> str:
     d = ev.to_dict()
     pct = lambda v: "—" if v is None else f"{100 * v:.1f} %"  # noqa: E731
@@ -551,7 +569,7 @@ def _evaluation_section(ev) -> str:
             f'<p>Reference: <code>{_e(ev.reference_source or "—")}</code>. Evaluated trees: {_e(region)}; '
             f'one-to-one optimal matching within {s["gate_m"]:g} m.{_e(align)}</p>'
             f'<div class="cards">{cards}</div>{"<ul>" + warn + "</ul>" if warn else ""}'
-            f'<h3>Errors of the matched trees</h3>{stable}{figs}'
+            f'<h3>Errors of the matched trees</h3>{stable}{_slices_table(ev)}{figs}'
             f'<h3>Per-tree comparison</h3>{_table(EVAL_TABLE, ev.rows, row_class=lambda r: r["status"], table_id="eval-table")}'
             '<p class="note">matched: paired with a reference tree; omission: reference tree not found; '
             'commission: detection without a reference tree; excluded: paired with a reference tree '

@@ -27,6 +27,9 @@ The steps for each stem candidate (heights are above the LOCAL ground at the ste
 7. ``remove_duplicates`` — two candidates with overlapping circles at breast height are one
    stem; the better one is kept. Last, a "stem" less than ``MIN_SLENDERNESS`` times as tall as
    thick is dropped (a stump, a boulder, a ring of foliage).
+8. ``reference_of_stem`` (:mod:`.reference`) — beside the DBH of step 3, the handheld-MLS
+   reference's: pass-through slices, RANSAC circles, credibility, the most credible slice,
+   footprint-corrected with the trajectory (:mod:`.footprint`); reported, never used above.
 """
 from __future__ import annotations
 
@@ -46,6 +49,7 @@ from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
 from .section import (OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
                       strong_returns)
 from .detect import StemCandidate, opaque_ransac, refine_circle
+from .reference import ReferenceDBH, auto_threshold, reference_dbh
 
 LOWEST_SLICE_M = 0.3  # the stem is followed down to this height above ground
 MIN_ARC_DEG = 60.0
@@ -465,6 +469,8 @@ class _Shared:
     cand_all: np.ndarray | None = None  # the candidate axes of the columns' points
     where: np.ndarray | None = None  # cloud index → row of cand_all
     voxel: float = 0.05
+    gps_time: np.ndarray | None = None
+    trajectory: object | None = None  # footprint.Trajectory in the frame of xyz
 
 
 def _stem_of_candidate(st: _Shared, i: int):
@@ -520,12 +526,41 @@ def _section_of_stem(st: _Shared, i: int) -> Circle | None:
                        rough=sm.dbh.rmse > st.rough)
 
 
+def reference_of_stem(st: _Shared, t: int) -> ReferenceDBH:
+    """Step 8 for measured stem t: the reference method's slice circles (:mod:`.reference`)."""
+    sm, cfg = st.measured[t], st.cfg
+    m = cfg.measure
+    threshold = m.reference_threshold_m or auto_threshold(sm.dbh.rmse, sm.band)
+    return reference_dbh(st.xyz, sm.column, sm.axis, sm.dbh.r, slices_m=m.reference_slices_m,
+                         threshold_m=threshold, r_limits=(cfg.stems.min_dbh_cm / 200, cfg.stems.max_dbh_cm / 200),
+                         rng=np.random.default_rng([st.seed, t, 8]), gps_time=st.gps_time,
+                         trajectory=st.trajectory, divergence_mrad=m.divergence_mrad,
+                         divergence_k=m.divergence_k, divergence_model=m.divergence_model)
+
+
+def _with_reference(tree: Tree, ref: ReferenceDBH) -> Tree:
+    """The Tree row's reference columns from step 8."""
+    tree.slices = {(f.lo, f.hi): (f.dbh_cm, f.credibility) for f in ref.fits}
+    b = ref.best
+    if b is not None:
+        tree.credibility, tree.slice_dbh_cm = b.credibility, b.dbh_cm
+        tree.slice_from_m, tree.slice_to_m = b.lo, b.hi
+        tree.footprint_correction_cm = b.correction_cm
+    tree.sensor_range_m = ref.range_m
+    return tree
+
+
 def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
                   hag: np.ndarray | None = None, seed: int = 0,
                   progress: Callable[[int], None] | None = None, intensity: np.ndarray | None = None,
-                  source: np.ndarray | None = None, index: ColumnIndex | None = None) -> list[Tree]:
+                  source: np.ndarray | None = None, index: ColumnIndex | None = None,
+                  gps_time: np.ndarray | None = None, trajectory=None) -> list[Tree]:
     """Trees from stem candidates: track (1), axis (2), DBH (3) per stem, duplicates (7),
-    crowns and heights (4), crown base (5), volume (6).
+    crowns and heights (4), crown base (5), volume (6), the reference method's DBH (8).
+
+    ``gps_time`` (per point, s) and ``trajectory`` (``footprint.Trajectory`` on the same clock,
+    in the frame of ``xyz``: ``read_tum(path).shifted(cloud.offset)``) let step 8 correct the
+    reference DBH for the beam footprint when ``cfg.measure.divergence_mrad`` > 0.
 
     ``hag``: heights above ground of ``xyz`` when already known; ``progress(n)`` is called
     after each candidate; ``intensity`` and ``source`` (station number) per point, when the
@@ -538,7 +573,8 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
         hag = ground.height_above(xyz)
     index = index or ColumnIndex(xyz[:, :2])
     z0 = ground.z_at(np.array([[c.x, c.y] for c in candidates]).reshape(-1, 2))
-    state = _Shared(xyz, ground, candidates, cfg, index, z0, float(hag.max(initial=0.0)), seed, intensity, source)
+    state = _Shared(xyz, ground, candidates, cfg, index, z0, float(hag.max(initial=0.0)), seed, intensity, source,
+                    gps_time=gps_time, trajectory=trajectory)
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
     for kind, item in filter(None, map_items(_stem_of_candidate, len(candidates), state, cfg.workers, progress)):
@@ -606,15 +642,18 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     if not measured:
         raise NoTreesError(f"{len(candidates)} stem candidate(s), but every one is less than "
                            f"{MIN_SLENDERNESS:g} times as tall as thick (stumps, boulders or shrubs?)")
+    state.measured = measured
+    refs = map_items(reference_of_stem, len(measured), state, cfg.workers) if m.reference_slices_m else None
     order = sorted(range(len(measured)), key=lambda i: (measured[i].dbh.cy, measured[i].dbh.cx))
     for k, i in enumerate(order, start=1):
         sm = measured[i]
         lean_axis = fit_axis(sm.slices, sm.axis.z0)
-        trees.append(Tree(
+        tree = Tree(
             tree_id=k, x=sm.dbh.cx, y=sm.dbh.cy, z_ground=sm.axis.z0, dbh_cm=200 * sm.dbh.r,
             height_m=sm.height_m, crown_base_m=sm.crown_base_m, volume_m3=sm.volume_m3,
             n_points=int(sm.dbh.n), fit_rmse_cm=100 * sm.dbh.rmse, quality=sm.quality,
-            lean_deg=lean_axis.lean_deg, arc_deg=sm.dbh.arc_deg, top_visible=sm.top_visible))
+            lean_deg=lean_axis.lean_deg, arc_deg=sm.dbh.arc_deg, top_visible=sm.top_visible)
+        trees.append(_with_reference(tree, refs[i]) if refs is not None else tree)
     return trees
 
 
