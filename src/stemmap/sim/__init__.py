@@ -18,7 +18,10 @@
   arc_deg_bh), ``station_XX_truth.npz`` (per point: kind, obj, range_true, mixed),
   ``truth.json`` (summary).
 
-Scenarios: ``"tls-slope"`` (30°) and ``"tls-flat"`` (2°). ``plot``: tally plot id 1–8,
+Scenarios: ``"tls-slope"`` (30°) and ``"tls-flat"`` (2°); ``"mls-loop"``: a handheld VLP-16 +
+IMU walked around a plot, written as a ROS 2 bag, a ROS 1 bag, a SLAM-quality map.laz and
+the truth (see :mod:`.mls`, options :class:`.mls.MLSOptions`, e.g. ``duration_s``,
+``azimuth_step_deg``). ``plot``: tally plot id 1–8,
 ``None`` (chosen by the seed) or ``"synthetic"``. Options: see :class:`ScenarioOptions`, e.g.
 ``n_stations``, ``spacing_m``, ``slope_deg``, ``angular_step_deg`` (1.0 = coarse, fast),
 ``noise_m``, ``max_range_m``, ``station_xy`` (explicit positions, world x up the slope).
@@ -47,6 +50,9 @@ __all__ = ["simulate", "SCENARIOS", "ScenarioOptions", "load_truth", "Truth", "s
 
 def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
     """Simulate ``scenario`` into ``out_dir`` (deterministic from ``seed``); returns the summary
-    with ``paths`` (stations, truth files), points per station and the run time. ``steps``: a
-    ``progress.Steps`` that shows the progress."""
+    with ``paths`` (stations or the log, truth files), points per station or sweep and the run
+    time. ``steps``: a ``progress.Steps`` that shows the progress."""
+    if scenario == "mls-loop":
+        from .mls import run_mls
+        return run_mls(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)
     return run_tls(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)

@@ -32,7 +32,8 @@ from .stand import PLOT_RADIUS, Stand, build_stand
 from .terrain import make_terrain
 from .tls import Scan, TLSSensor, rot_z, scan
 
-SCENARIOS = {"tls-slope": 30.0, "tls-flat": 2.0}
+SCENARIOS = {"tls-slope": 30.0, "tls-flat": 2.0,
+             "mls-loop": None}  # handheld VLP-16 + IMU (sim/mls.py: its own options; slope 5–10°)
 
 
 @dataclass
