@@ -149,3 +149,15 @@ def test_plot_polygon_crops_and_sets_the_area(tmp_path):
     xy = [tuple(float(v) for v in row.split(",")[1:3]) for row in rows]
     assert 3 <= len(xy) <= 6 and all(-1.2 <= x <= 5.2 and -1.2 <= y <= 5.2 for x, y in xy)
     one_line_error(run("inventory", REAL_LAZ, "-o", tmp_path / "p", "--plot", poly, "--plot-radius", "5"), "--plot")
+
+
+@pytest.mark.parametrize("kind,needle", [("missing", "no such file"), ("folder", "not a readable ROS bag"),
+                                          ("pcap", "not a readable PCAP")])
+def test_odometry_bad_logs_one_line_and_nothing_written(tmp_path, kind, needle):
+    log = tmp_path / {"missing": "none.bag", "folder": "empty_bag", "pcap": "junk.pcap"}[kind]
+    if kind == "folder":
+        log.mkdir()
+    elif kind == "pcap":
+        log.write_bytes(b"hello\n")
+    one_line_error(run("odometry", log, "-o", tmp_path / "o"), str(log), needle)
+    assert not (tmp_path / "o").exists()

@@ -163,6 +163,41 @@ def register(
 
 
 @app.command()
+def odometry(
+    log: Path = typer.Argument(..., help="the raw sensor log: a ROS 2 bag folder, a ROS 1 .bag or a Velodyne .pcap"),
+    out_dir: Path = OutOpt,
+    config: Optional[Path] = ConfigOpt,
+    topic: Optional[str] = typer.Option(None, "--topic", help="the PointCloud2 topic (default: found by message type)"),
+    imu_topic: Optional[str] = typer.Option(None, "--imu-topic", help="the Imu topic (default: found by message type; none = no IMU)"),
+    run_inventory: bool = typer.Option(False, "--inventory", help="continue into the inventory of the map: trees.csv, trees.gpkg, report.html, ... in the same folder"),
+    divergence_mrad: float = typer.Option(3.0, "--divergence-mrad", min=0.0, max=50.0, help="with --inventory: the sensor's beam divergence for the reference slices' correction, mrad (VLP-16: 3; 0 = none)"),
+    force: bool = ForceOpt,
+    quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
+):
+    """Lidar odometry of a handheld scan (VLP-16 + IMU): de-skew, KISS-ICP with the gyro as initial guess; trajectory.tum and map.laz (and with --inventory the inventory of the map)."""
+    def body():
+        from .odometry import run_odometry
+        cfg = _config(config)
+        res = run_odometry(log, out_dir, cfg, force=force, quiet=quiet, topic=topic, imu_topic=imu_topic)
+        out.print(f"{len(res.times)} sweeps, {res.n_map_points:,} map points"
+                  + ("" if res.imu_used else " (no IMU)") + ("" if res.deskewed else " (not de-skewed)"),
+                  highlight=False)
+        written = list(res.written)
+        if run_inventory:
+            from .pipeline import inventory as run
+            cfg.measure.divergence_mrad = divergence_mrad
+            inv = run([out_dir / "map.laz"], out_dir, cfg, force=True, quiet=quiet,
+                      trajectory=out_dir / "trajectory.tum")
+            p = inv.summary["plot"]
+            out.print(f"{inv.summary['n_trees']} trees, {p['stems_per_ha']:.0f} stems/ha, "
+                      f"basal area {p['basal_area_m2_per_ha']:.1f} m²/ha", highlight=False)
+            written += [w for w in inv.written if w not in written]
+        _written(written, out_dir)
+    _run(body, log_json)
+
+
+@app.command()
 def evaluate(
     trees: Path = typer.Argument(..., help="trees.csv written by stemmap"),
     reference: Path = typer.Option(..., "--reference", help="field tally or truth CSV (id, x, y, dbh_cm[, height_m, crown_base_m])"),
@@ -193,7 +228,7 @@ def evaluate(
 
 @app.command()
 def simulate(
-    scenario: str = typer.Argument(..., help="tls-slope or tls-flat"),
+    scenario: str = typer.Argument(..., help="tls-slope, tls-flat (stations of a levelled scanner) or mls-loop (a handheld VLP-16 + IMU walked around a plot: ROS 2 bag, ROS 1 bag, map.laz)"),
     out_dir: Path = OutOpt,
     seed: int = typer.Option(0, "--seed", help="random seed: the same seed gives the same scans"),
     plot: Optional[int] = typer.Option(None, "--plot", help="field plot (1–8 of the shared tally) that drives the stand (default: chosen by the seed)"),
@@ -201,6 +236,8 @@ def simulate(
     spacing: float = typer.Option(5.0, "--spacing", min=0.5, max=50.0, help="distance between stations along the baseline, m"),
     slope: Optional[float] = typer.Option(None, "--slope", min=0.0, max=60.0, help="ground slope, degrees (default: 30 for tls-slope, 2 for tls-flat)"),
     step: Optional[float] = typer.Option(None, "--step", min=0.05, max=5.0, help="angular step of the scanner, degrees (0.05–5; 0.25–0.6 realistic, default 0.25; larger is faster and sparser)"),
+    duration: Optional[float] = typer.Option(None, "--duration", min=1.0, max=3600.0, help="mls-loop: length of the walk, s (default: the whole loop, about 90 s)"),
+    azimuth_step: Optional[float] = typer.Option(None, "--azimuth-step", min=0.1, max=5.0, help="mls-loop: VLP-16 azimuth step, degrees (0.2 = the real sensor at 10 Hz; larger is faster and sparser)"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
@@ -210,11 +247,14 @@ def simulate(
         from .sim import SCENARIOS, simulate as run
         if scenario not in SCENARIOS:
             raise StemmapError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-        opts = {"n_stations": stations, "spacing_m": spacing}
+        if scenario == "mls-loop":
+            opts = {k: v for k, v in (("duration_s", duration), ("azimuth_step_deg", azimuth_step)) if v is not None}
+        else:
+            opts = {"n_stations": stations, "spacing_m": spacing}
+            if step is not None:
+                opts["angular_step_deg"] = step
         if slope is not None:
             opts["slope_deg"] = slope
-        if step is not None:
-            opts["angular_step_deg"] = step
         from .io.atomic import OutputDir
         from .progress import Steps
         od = OutputDir(out_dir, force)

@@ -93,12 +93,25 @@ class OutputConfig(_Section):
     cloud_max_points: int = Field(0, ge=0, description="decimate cloud.laz to at most this many points (0 = keep all)")
 
 
+class OdometryConfig(_Section):
+    """Handheld 16-beam lidar odometry (odometry/*)."""
+    min_range_m: float = Field(1.0, ge=0, description="returns closer than this are dropped (the operator carrying the sensor), m")
+    max_range_m: float = Field(80.0, gt=0, description="returns farther than this are dropped, m")
+    icp_range_m: float = Field(30.0, gt=0, description="the ICP uses returns up to this range and keeps its local map within it (a forest seen by a 16-beam sensor: few useful returns beyond), m")
+    voxel_m: float = Field(0.0, ge=0, description="KISS-ICP map voxel, m (0 = auto: from the ranges of the first sweeps)")
+    deskew: bool = Field(True, description="correct each sweep for the motion during the revolution (needs per-point times)")
+    use_imu: bool = Field(True, description="use the gyro's rotation as the initial guess and for de-skewing, and gravity to level the map")
+    map_voxel_m: float = Field(0.01, gt=0, description="map.laz keeps one point per voxel of this size, m")
+    loop_closure: bool = Field(True, description="close loops with stems as landmarks and a pose graph")
+
+
 class Config(_Section):
     terrain: TerrainConfig = TerrainConfig()
     stems: StemsConfig = StemsConfig()
     measure: MeasureConfig = MeasureConfig()
     registration: RegisterConfig = RegisterConfig()
     output: OutputConfig = OutputConfig()
+    odometry: OdometryConfig = OdometryConfig()
     seed: int = Field(0, description="random seed for RANSAC and ICP restarts")
     workers: int = Field(0, ge=0, description="processes for stem detection and measurement (0: one per CPU core, 1: this process only)")
 

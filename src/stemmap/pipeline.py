@@ -210,6 +210,7 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 "diameter_classes": diameter_classes(trees, 5.0, area),
                 "inputs": [str(p) for p in paths], "offset": cloud.offset.tolist(),
                 "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs, "area_method": area_method,
+                **({"trajectory": _trajectory_xy(traj, cloud.offset)} if traj is not None else {}),
                 "footprint_correction": footprint_summary(cfg.measure.divergence_mrad, cfg.measure.divergence_k,
                                                           cfg.measure.divergence_model, cloud.attrs.get("gps_time"),
                                                           traj),
@@ -279,6 +280,13 @@ def write_tree_outputs(outdir: OutputDir, steps: Steps, trees: list[Tree], summa
                 cloud_job.result()
             except BaseException:
                 pass
+
+
+def _trajectory_xy(traj, offset, most: int = 2000) -> dict:
+    """The sensor's path for the report's map (output frame, at most ``most`` points)."""
+    step = max(1, len(traj.t) // most)
+    xy = traj.xyz[::step, :2] + np.asarray(offset, float)[:2]
+    return {"x": xy[:, 0].round(3).tolist(), "y": xy[:, 1].round(3).tolist()}
 
 
 def _same_crs(a: str, b: str) -> bool:
