@@ -57,8 +57,10 @@ def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(times, (N, 4, 4) poses) from a TUM file."""
-    rows = np.loadtxt(path, comments="#", ndmin=2)
+    """(times, (N, 4, 4) poses) from a TUM file (:mod:`stemmap.io.tum`)."""
+    from ..io.tum import read_tum_rows
+
+    rows = read_tum_rows(path)
     poses = np.repeat(np.eye(4)[None], len(rows), axis=0)
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]

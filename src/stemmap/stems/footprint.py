@@ -48,11 +48,9 @@ Without a trajectory no correction is made.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
 from ..geometry.circle import Circle, fit_geometric
 
 TIME_SLACK_S = 0.2  # a point up to this long before the first / after the last pose still has a position
@@ -80,33 +78,10 @@ class Trajectory:
 
 
 def read_tum(path) -> Trajectory:
-    """A TUM trajectory ("t x y z qx qy qz qw" per line, '#' comments): the positions by time;
-    one-line errors for a missing, empty or malformed file."""
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise InputError(path, "trajectory file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read as a TUM trajectory ({exc.__class__.__name__})") from None
-    rows = []
-    for k, ln in enumerate(lines, start=1):
-        s = ln.strip()
-        if not s or s.startswith("#"):
-            continue
-        parts = s.replace(",", " ").split()
-        if len(parts) != 8:
-            raise InputError(path, f"line {k}: a TUM pose has 8 numbers (t x y z qx qy qz qw), found {len(parts)}")
-        try:
-            rows.append([float(v) for v in parts[:4]])
-        except ValueError:
-            raise InputError(path, f"line {k}: not a number in {s[:60]!r}") from None
-    if len(rows) < 2:
-        raise InputError(path, "a trajectory needs at least two poses")
-    a = np.array(rows)
-    if not np.isfinite(a).all():
-        raise InputError(path, "non-finite values in the trajectory")
-    a = a[np.argsort(a[:, 0], kind="stable")]
+    """A TUM trajectory (:mod:`stemmap.io.tum`): the sensor positions by time."""
+    from ..io.tum import read_tum_rows
+
+    a = read_tum_rows(path)
     return Trajectory(a[:, 0], a[:, 1:4], str(path))
 
 
