@@ -37,6 +37,7 @@ import numpy as np
 
 from .errors import InputError, StemmapError
 from .inventory import TREE_COLUMNS, Tree, parse_slice_column, read_trees_csv
+from .io.text import read_text
 
 # Accepted column names (lower case) → canonical field; the first name found wins.
 _ALIASES = {
@@ -83,12 +84,7 @@ class TreeSet:
 # ---------------------------------------------------------------------------------------- read
 def _read_csv(path: Path) -> tuple[list[str], list[tuple[int, list[str]]], str]:
     """Header (lower case, stripped), (line number, row) pairs and delimiter of a CSV."""
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read as a text table ({exc.__class__.__name__})") from None
+    text = read_text(path, "file not found", "cannot read as a text table")
     numbered = [(k + 1, ln) for k, ln in enumerate(text.splitlines()) if ln.strip()]
     if not numbered:
         raise InputError(path, "empty file")

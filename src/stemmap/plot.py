@@ -125,13 +125,10 @@ def _csv_ring(path: Path, text: str) -> np.ndarray:
 def read_polygon(path) -> PlotPolygon:
     """A plot polygon from a CSV of x, y vertices (m) or a GeoJSON (.geojson / .json, or any
     file starting with '{'); one-line errors naming the file."""
+    from .io.text import read_text
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(path, "plot polygon file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read the plot polygon ({exc.__class__.__name__})") from None
+    text = read_text(path, "plot polygon file not found", "cannot read the plot polygon")
     if path.suffix.lower() in (".geojson", ".json") or text.lstrip().startswith("{"):
         try:
             obj = json.loads(text)

@@ -7,18 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .text import read_text
 
 
 def read_tum_rows(path: str | Path) -> np.ndarray:
     """The (N, 8) rows of a TUM file sorted by time; one-line errors for a missing, empty or
     malformed file."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise InputError(path, "trajectory file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read as a TUM trajectory ({exc.__class__.__name__})") from None
+    lines = read_text(path, "trajectory file not found", "cannot read as a TUM trajectory").splitlines()
     rows = []
     for k, ln in enumerate(lines, start=1):
         s = ln.strip()

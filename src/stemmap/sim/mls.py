@@ -61,7 +61,7 @@ from ..io.atomic import atomic_path, write_text
 from ..parallel import cpu_count
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .rosbag_out import LogWriter
-from .scenarios import _csv, _no_step, clear_stations
+from .scenarios import _csv, _no_step, check_options, clear_stations
 from .stand import build_stand
 from .terrain import make_terrain
 from .velodyne import VLP16, SceneIndex, firing_pattern, sweep
@@ -330,10 +330,7 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     truth_ground.npz, truth_stations.csv, map_truth.npz, truth.json. Returns the summary."""
     if scenario != "mls-loop":
         raise StemmapError(f"unknown scenario {scenario!r}")
-    unknown = set(options) - set(option_names())
-    if unknown:
-        raise StemmapError(f"unknown simulate option(s): {', '.join(sorted(unknown))} "
-                           f"(valid: {', '.join(option_names())})")
+    check_options(options, option_names())
     opt = MLSOptions(**options)
     t_start = time.time()
     out = Path(out_dir)

@@ -132,6 +132,13 @@ def _csv(header: list[str], rows: list[list]) -> str:
     return buf.getvalue()
 
 
+def check_options(options: dict, names: list[str]) -> None:
+    """A one-line error for options a scenario does not have (naming the valid ones)."""
+    unknown = set(options) - set(names)
+    if unknown:
+        raise StemmapError(f"unknown simulate option(s): {', '.join(sorted(unknown))} (valid: {', '.join(names)})")
+
+
 @contextlib.contextmanager
 def _no_step(name: str, total: int | None = 1):
     yield lambda n=1: None
@@ -142,10 +149,7 @@ def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     (``steps``: a ``progress.Steps`` showing the progress)."""
     if scenario not in SCENARIOS:
         raise StemmapError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
-    unknown = set(options) - set(option_names())
-    if unknown:
-        raise StemmapError(f"unknown simulate option(s): {', '.join(sorted(unknown))} "
-                           f"(valid: {', '.join(option_names())})")
+    check_options(options, option_names())
     opt = ScenarioOptions(**options)
     slope = SCENARIOS[scenario] if opt.slope_deg is None else float(opt.slope_deg)
     t_start = time.time()
