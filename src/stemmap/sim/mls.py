@@ -61,7 +61,7 @@ from ..io.atomic import atomic_path, write_text
 from ..parallel import cpu_count
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .rosbag_out import LogWriter
-from .scenarios import _csv, _no_step, check_options, clear_stations
+from .scenarios import _csv, _no_step, check_options, clear_stations, write_truth_trees
 from .stand import build_stand
 from .terrain import make_terrain
 from .velodyne import VLP16, SceneIndex, firing_pattern, sweep
@@ -451,24 +451,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         R_e = np.einsum("iab,ibc->iac", Rotation.from_rotvec(e[:, 3:]).as_matrix(), R_m) if len(ts) else R_m
         write_text(out / "map_trajectory.tum", "# t x y z qx qy qz qw (poses map.laz was built with)\n"
                    + _tum(CLOCK_START + ts, p_m + e[:, :3], R_e))
-        rows = []
-        for t in stand.trees:
-            q = R_mw @ np.array([t.x, t.y, t.z_ground]) + T_mw[:3, 3]
-            in_plot = bool(np.hypot(t.x, t.y) <= opt.plot_radius_m)
-            rows.append([t.tree_id, float(q[0]), float(q[1]), float(q[2]), t.dbh_cm, t.height_m, t.crown_base_m,
-                         t.volume_m3(), t.lean_deg, int(top_hits[t.tree_id] >= 3), int(in_plot), 0, t.field_tree,
-                         int(t.height_measured), t.axis_ratio, t.bark_m * 1000, t.crown_radius_m, float(t.x), float(t.y)])
-        write_text(out / "truth_trees.csv", _csv(
-            ["tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "crown_base_m", "volume_m3", "lean_deg",
-             "top_visible", "in_plot", "in_belt", "field_tree", "height_measured", "axis_ratio", "bark_mm",
-             "crown_radius_m", "x_world", "y_world"], rows))
-        sap = []
-        for s in stand.saplings:
-            q = R_mw @ np.array([s.x, s.y, s.z_ground]) + T_mw[:3, 3]
-            sap.append([s.tree_id, float(q[0]), float(q[1]), float(q[2]), s.dbh_cm, s.height_m, s.lean_deg,
-                        int(np.hypot(s.x, s.y) <= opt.plot_radius_m)])
-        write_text(out / "truth_saplings.csv", _csv(
-            ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], sap))
+        write_truth_trees(out, stand, R_mw, T_mw[:3, 3], top_visible=lambda t: top_hits[t.tree_id] >= 3,
+                          in_plot=lambda t: np.hypot(t.x, t.y) <= opt.plot_radius_m, in_belt=lambda t: False)
         # the map as the one "station" of the output frame (for load_truth), and the ground
         write_text(out / "truth_stations.csv", _csv(
             ["station", "file", "x", "y", "z", "yaw_deg", "roll_deg", "pitch_deg"]
@@ -492,7 +476,7 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     summary = {
         "scenario": scenario, "seed": seed, "plot": stand.plot, "slope_deg": slope,
         "plot_centre_xy": [float(centre[0]), float(centre[1])], "plot_radius_m": opt.plot_radius_m,
-        "n_trees": len(stand.trees), "n_trees_in_plot": int(sum(r[10] for r in rows)),
+        "n_trees": len(stand.trees), "n_trees_in_plot": int(sum(np.hypot(t.x, t.y) <= opt.plot_radius_m for t in stand.trees)),
         "n_saplings": len(stand.saplings), "n_shrubs": len(stand.shrubs),
         "loop_length_m": round(walk.length_m, 2), "walk_s": round(walk.t_end, 3), "log_s": round(t_log, 3),
         "closed_loop": bool(opt.duration_s is None or opt.duration_s >= walk.t_end),

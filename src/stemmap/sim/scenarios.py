@@ -139,6 +139,32 @@ def check_options(options: dict, names: list[str]) -> None:
         raise StemmapError(f"unknown simulate option(s): {', '.join(sorted(unknown))} (valid: {', '.join(names)})")
 
 
+TRUTH_TREE_COLUMNS = ["tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "crown_base_m", "volume_m3", "lean_deg",
+                      "top_visible", "in_plot", "in_belt", "field_tree", "height_measured", "axis_ratio", "bark_mm",
+                      "crown_radius_m", "x_world", "y_world"]
+
+
+def write_truth_trees(out: Path, stand, R: np.ndarray, t: np.ndarray, top_visible, in_plot, in_belt) -> None:
+    """truth_trees.csv and truth_saplings.csv: the stand in the output frame (``R``, ``t``: world →
+    output) with the scenario's flags (``top_visible``, ``in_plot``, ``in_belt``: functions of a
+    stem); x_world, y_world keep the world position."""
+    rows = []
+    for s in stand.trees:
+        p = R @ np.array([s.x, s.y, s.z_ground]) + t
+        rows.append([s.tree_id, float(p[0]), float(p[1]), float(p[2]), s.dbh_cm, s.height_m, s.crown_base_m,
+                     s.volume_m3(), s.lean_deg, int(bool(top_visible(s))), int(bool(in_plot(s))),
+                     int(bool(in_belt(s))), s.field_tree, int(s.height_measured), s.axis_ratio, s.bark_m * 1000,
+                     s.crown_radius_m, float(s.x), float(s.y)])
+    write_text(out / "truth_trees.csv", _csv(TRUTH_TREE_COLUMNS, rows))
+    saps = []
+    for s in stand.saplings:
+        p = R @ np.array([s.x, s.y, s.z_ground]) + t
+        saps.append([s.tree_id, float(p[0]), float(p[1]), float(p[2]), s.dbh_cm, s.height_m, s.lean_deg,
+                     int(bool(in_plot(s)))])
+    write_text(out / "truth_saplings.csv", _csv(
+        ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], saps))
+
+
 @contextlib.contextmanager
 def _no_step(name: str, total: int | None = 1):
     yield lambda n=1: None
@@ -228,25 +254,9 @@ def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         vis = visibility(stand, terrain, scans, T_w)
         R_out, t_out = T_out[:3, :3], T_out[:3, 3]
         belt = (opt.belt_length_m / 2, opt.belt_width_m / 2)
-        tree_rows = []
-        for t in stand.trees:
-            p = R_out @ np.array([t.x, t.y, t.z_ground]) + t_out
-            top_vis = bool(vis["top"].get(t.tree_id, 0) >= 3)
-            tree_rows.append([t.tree_id, float(p[0]), float(p[1]), float(p[2]), t.dbh_cm, t.height_m, t.crown_base_m,
-                              t.volume_m3(), t.lean_deg, int(top_vis), int(t.in_plot),
-                              int(abs(t.x) <= belt[0] and abs(t.y) <= belt[1]), t.field_tree, int(t.height_measured),
-                              t.axis_ratio, t.bark_m * 1000, t.crown_radius_m, float(t.x), float(t.y)])
-        write_text(out / "truth_trees.csv", _csv(
-            ["tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "crown_base_m", "volume_m3", "lean_deg",
-             "top_visible", "in_plot", "in_belt", "field_tree", "height_measured", "axis_ratio", "bark_mm",
-             "crown_radius_m", "x_world", "y_world"], tree_rows))
-        sap_rows = []
-        for s in stand.saplings:
-            p = R_out @ np.array([s.x, s.y, s.z_ground]) + t_out
-            sap_rows.append([s.tree_id, float(p[0]), float(p[1]), float(p[2]), s.dbh_cm, s.height_m, s.lean_deg,
-                             int(s.in_plot)])
-        write_text(out / "truth_saplings.csv", _csv(
-            ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], sap_rows))
+        write_truth_trees(out, stand, R_out, t_out, top_visible=lambda t: vis["top"].get(t.tree_id, 0) >= 3,
+                          in_plot=lambda t: t.in_plot,
+                          in_belt=lambda t: abs(t.x) <= belt[0] and abs(t.y) <= belt[1])
         write_text(out / "truth_visibility.csv", _csv(
             ["tree_id", "station", "distance_m", "n_stem_points", "n_points_bh", "arc_deg_bh"], vis["rows"]))
 
@@ -269,7 +279,7 @@ def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     summary = {
         "scenario": scenario, "seed": seed, "plot": stand.plot, "slope_deg": slope,
         "n_trees": len(stand.trees), "n_trees_in_plot": int(sum(t.in_plot for t in stand.trees)),
-        "n_trees_in_belt": int(sum(r[11] for r in tree_rows)), "n_saplings": len(stand.saplings),
+        "n_trees_in_belt": int(sum(abs(t.x) <= belt[0] and abs(t.y) <= belt[1] for t in stand.trees)), "n_saplings": len(stand.saplings),
         "n_shrubs": len(stand.shrubs), "stations": files, "points_per_station": n_points,
         "beams_per_station": scans[0].n_beams if scans else 0,
         "mixed_fraction": [float(s.mixed.mean()) for s in scans],
