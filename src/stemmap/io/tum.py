@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .atomic import write_text
 from .text import read_text
 
 
@@ -33,3 +34,17 @@ def read_tum_rows(path: str | Path) -> np.ndarray:
     if not np.isfinite(a).all():
         raise InputError(path, "non-finite values in the trajectory")
     return a[np.argsort(a[:, 0], kind="stable")]
+
+
+def tum_text(times: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray, comment: str = "t x y z qx qy qz qw") -> str:
+    """The lines of a TUM file: ``# comment`` then one pose per line (times and positions to
+    the microsecond and micrometre, quaternions to 1e-9)."""
+    return f"# {comment}\n" + "".join(
+        f"{a:.6f} {b[0]:.6f} {b[1]:.6f} {b[2]:.6f} {c[0]:.9f} {c[1]:.9f} {c[2]:.9f} {c[3]:.9f}\n"
+        for a, b, c in zip(times, xyz, quat_xyzw))
+
+
+def write_tum(path: str | Path, times: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray,
+              comment: str = "t x y z qx qy qz qw") -> None:
+    """A TUM trajectory file, written atomically."""
+    write_text(path, tum_text(times, xyz, quat_xyzw, comment))

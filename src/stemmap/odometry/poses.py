@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..io.atomic import write_text
 
 
 def rodrigues(rotvec: np.ndarray) -> np.ndarray:
@@ -50,10 +49,11 @@ def tum_rows(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
 
 
 def write_tum(path: str | Path, times: np.ndarray, poses: np.ndarray) -> None:
-    """TUM trajectory: one line ``t x y z qx qy qz qw`` per pose (atomic)."""
+    """TUM trajectory of (N, 4, 4) poses (:mod:`stemmap.io.tum`, atomic)."""
+    from ..io.tum import write_tum as write_rows
+
     rows = tum_rows(times, poses)
-    lines = ["# t x y z qx qy qz qw"] + [f"{r[0]:.6f} " + " ".join(f"{v:.6f}" for v in r[1:]) for r in rows]
-    write_text(path, "\n".join(lines) + "\n")
+    write_rows(path, rows[:, 0], rows[:, 1:4], rows[:, 4:8])
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

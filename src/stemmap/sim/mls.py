@@ -58,6 +58,7 @@ from ..cloud import Cloud
 from ..errors import StemmapError
 from ..io import write_cloud
 from ..io.atomic import atomic_path, write_text
+from ..io.tum import write_tum
 from ..parallel import cpu_count
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .rosbag_out import LogWriter
@@ -316,12 +317,6 @@ def voxel_first(xyz: np.ndarray, voxel: float) -> np.ndarray:
     return np.sort(first)
 
 
-def _tum(t: np.ndarray, p: np.ndarray, R: np.ndarray) -> str:
-    q = Rotation.from_matrix(R).as_quat()  # x y z w
-    return "".join(f"{a:.6f} {b[0]:.6f} {b[1]:.6f} {b[2]:.6f} {c[0]:.9f} {c[1]:.9f} {c[2]:.9f} {c[3]:.9f}\n"
-                   for a, b, c in zip(t, p, q))
-
-
 # ------------------------------------------------------------------ the scenario
 
 def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
@@ -445,12 +440,12 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         ts = np.asarray(stamps)
         p_w, R_w = walk.pose(ts) if len(ts) else (np.zeros((0, 3)), np.zeros((0, 3, 3)))
         p_m, R_m = p_w @ R_mw.T + T_mw[:3, 3], np.einsum("ab,ibc->iac", R_mw, R_w)
-        write_text(out / "truth_trajectory.tum", "# t x y z qx qy qz qw (true sensor poses, MAP frame)\n"
-                   + _tum(CLOCK_START + ts, p_m, R_m))
+        write_tum(out / "truth_trajectory.tum", CLOCK_START + ts, p_m, Rotation.from_matrix(R_m).as_quat(),
+                  "t x y z qx qy qz qw (true sensor poses, MAP frame)")
         e = drift(ts) if len(ts) else np.zeros((0, 6))
         R_e = np.einsum("iab,ibc->iac", Rotation.from_rotvec(e[:, 3:]).as_matrix(), R_m) if len(ts) else R_m
-        write_text(out / "map_trajectory.tum", "# t x y z qx qy qz qw (poses map.laz was built with)\n"
-                   + _tum(CLOCK_START + ts, p_m + e[:, :3], R_e))
+        write_tum(out / "map_trajectory.tum", CLOCK_START + ts, p_m + e[:, :3], Rotation.from_matrix(R_e).as_quat(),
+                  "t x y z qx qy qz qw (poses map.laz was built with)")
         write_truth_trees(out, stand, R_mw, T_mw[:3, 3], top_visible=lambda t: top_hits[t.tree_id] >= 3,
                           in_plot=lambda t: np.hypot(t.x, t.y) <= opt.plot_radius_m, in_belt=lambda t: False)
         # the map as the one "station" of the output frame (for load_truth), and the ground
