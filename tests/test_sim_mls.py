@@ -133,6 +133,7 @@ def test_sweep_points_fall_on_the_map_with_the_true_poses(walk_run, bags):
     out, _ = walk_run
     _, clouds, _ = bags["log_ros2"]
     t, p, rot = _tum(out / "truth_trajectory.tum")
+    _, p_map, rot_map = _tum(out / "map_trajectory.tum")  # the same poses plus the map's drift
     slerp = Slerp(t, rot)
     cloud = read_cloud(out / "map.laz")
     assert cloud.attrs["gps_time"].min() >= CLOCK_START and cloud.attrs["gps_time"].max() < CLOCK_START + 3.0
@@ -145,12 +146,14 @@ def test_sweep_points_fall_on_the_map_with_the_true_poses(walk_run, bags):
         tp = tp[ok]
         xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])[ok].astype(float)
         pos = np.column_stack([np.interp(tp, t, p[:, i]) for i in range(3)])
-        w = slerp(tp).apply(xyz) + pos  # de-skewed with the true pose of each point's time
+        # the sweep's drift (constant over a sweep, about the sensor)
+        drift, e = rot_map[k] * rot[k].inv(), p_map[k] - p[k]
+        w = drift.apply(slerp(tp).apply(xyz)) + pos + e  # de-skewed with the pose of each point's time
         d, _ = tree.query(w)
         assert np.median(d) < 0.012
         # without the per-point poses (one pose per sweep) the end of the sweep is visibly skewed
         late = tp > stamp + 0.07
-        w0 = rot[k].apply(xyz[late]) + p[k]
+        w0 = rot_map[k].apply(xyz[late]) + p_map[k]
         assert np.median(tree.query(w0)[0]) > 2 * np.median(d[late]) + 0.01
 
 

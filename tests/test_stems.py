@@ -546,3 +546,25 @@ def test_strong_returns_leave_out_the_weak_edges_per_station():
     assert strong_returns(np.zeros(50), None) is None  # a cloud without intensities
     # whatever the scaling, at most half of a station's returns go (the rule is relative to its median)
     assert strong_returns(rng.lognormal(0, 2, 1000), None).mean() >= 0.5
+
+
+@pytest.mark.parametrize("ring_fraction, found", [(0.03, True), (0.01, False)])
+def test_stray_points_inside_a_ring_of_a_mobile_map_keep_the_stem(monkeypatch, ring_fraction, found):
+    """A mobile map sees a stem from all round, each view with its mixed pixels and a few cm of
+    drift: some points stray inside the ring. A ring seen from all round is never a bush's
+    front, so it is allowed a few (3 %); the limit for arcs (1 %) would lose the tree."""
+    import stemmap.stems.detect as detect
+    monkeypatch.setattr(detect, "RING_INSIDE_FRACTION", ring_fraction)
+    sc = Scene(seed=11)
+    sc.stem(0.0, 0.0, 23.0, 12.0, stations=FULL, noise=0.004, h_visible=5.0)
+    pts = sc.parts[-1]
+    n = int(0.02 * len(pts))  # 2 % strays, anywhere in the disc of half the radius
+    a, rr = sc.rng.uniform(0, 2 * np.pi, n), 0.115 * 0.5 * np.sqrt(sc.rng.uniform(0, 1, n))
+    sc.parts.append(np.column_stack([rr * np.cos(a), rr * np.sin(a), sc.rng.uniform(0.0, 5.0, n)]))
+    trees = run(sc.cloud()) if found else None
+    if not found:
+        with pytest.raises(NoTreesError):
+            run(sc.cloud())
+        return
+    t, d = nearest(trees, 0.0, 0.0)
+    assert d < 0.02 and abs(t.dbh_cm - 23.0) <= 0.5

@@ -238,6 +238,7 @@ def simulate(
     step: Optional[float] = typer.Option(None, "--step", min=0.05, max=5.0, help="angular step of the scanner, degrees (0.05–5; 0.25–0.6 realistic, default 0.25; larger is faster and sparser)"),
     duration: Optional[float] = typer.Option(None, "--duration", min=1.0, max=3600.0, help="mls-loop: length of the walk, s (default: the whole loop, about 90 s)"),
     azimuth_step: Optional[float] = typer.Option(None, "--azimuth-step", min=0.1, max=5.0, help="mls-loop: VLP-16 azimuth step, degrees (0.2 = the real sensor at 10 Hz; larger is faster and sparser)"),
+    pcap: bool = typer.Option(False, "--pcap", help="mls-loop: also write log.pcap, the same sweeps as the VLP-16's own packets (a Velodyne capture for `stemmap odometry`; about 1 MB per second of log)"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
@@ -249,6 +250,10 @@ def simulate(
             raise StemmapError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
         if scenario == "mls-loop":
             opts = {k: v for k, v in (("duration_s", duration), ("azimuth_step_deg", azimuth_step)) if v is not None}
+            if pcap:
+                opts["pcap"] = True
+        elif pcap:
+            raise StemmapError("--pcap is an option of the mls-loop scenario (a Velodyne capture of the handheld log)")
         else:
             opts = {"n_stations": stations, "spacing_m": spacing}
             if step is not None:

@@ -16,12 +16,14 @@ _NO_TIMES = np.zeros(0)
 
 
 def auto_voxel(ranges: np.ndarray, icp_range: float) -> float:
-    """A map voxel from the ranges seen: KISS-ICP's rule (max range / 100) applied to the range
-    the sensor actually sees (the 95th percentile, within the ICP's range), within 0.2 … 1.0 m:
-    a forest seen to 30 m gets 0.3 m voxels, which keep several points across a stem."""
+    """A map voxel from the ranges seen: twice KISS-ICP's ratio (max range / 100) applied to the
+    range the sensor actually sees (the 95th percentile, within the ICP's range), within
+    0.25 … 1.0 m. A forest seen to 25 m gets 0.5 m voxels: on the simulated walks these were
+    both twice as fast and more accurate than 0.25 m (ATE 2.6 vs 3.0 cm over a 103 m loop;
+    KISS-ICP's own rule for a 100 m sensor would give 1 m)."""
     ranges = ranges[ranges <= icp_range]
     r95 = float(np.percentile(ranges, 95)) if len(ranges) else icp_range
-    return float(np.clip(r95 / 100.0, 0.2, 1.0))
+    return float(np.clip(r95 / 50.0, 0.25, 1.0))
 
 
 def kiss_config(cfg: OdometryConfig, voxel: float):
@@ -32,10 +34,10 @@ def kiss_config(cfg: OdometryConfig, voxel: float):
     kc.data.min_range = cfg.min_range_m
     kc.data.deskew = False  # the points come de-skewed (deskew.py)
     kc.mapping.voxel_size = voxel
-    # fewer points per voxel and iterations than KISS-ICP's 20 and 500: 1.5x faster, no less
+    # fewer points per voxel and iterations than KISS-ICP's 20 and 500: faster, no less
     # accurate on a walk (the prediction is close)
-    kc.mapping.max_points_per_voxel = 8
-    kc.registration.max_num_iterations = 15
+    kc.mapping.max_points_per_voxel = 4
+    kc.registration.max_num_iterations = 10
     # walking speed: the prediction errs by centimetres, not the car's metres (KISS-ICP's defaults
     # 2.0 m and 0.1 m keep the correspondence distance at 6 m for a whole walk)
     kc.adaptive_threshold.initial_threshold = 0.5

@@ -194,63 +194,62 @@ def voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
     return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
-def build_map(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], voxel: float,
-              deskewed: bool, advance=lambda n=1: None) -> Cloud:
-    """All sweeps in the MAP frame, each de-skewed with the motion between its pose and the next,
-    one point per ``voxel`` (the first seen), gps_time = the sweep's time, intensity."""
-    parts_xyz, parts_t, parts_i, parts_k = [], [], [], []
-    chunk: list[tuple] = []
-    n_chunk = 0
-
-    def flush():
-        nonlocal chunk, n_chunk
-        if not chunk:
-            return
-        xyz = np.vstack([c[0] for c in chunk])
-        keys = voxel_keys(xyz, voxel)
-        _, first = np.unique(keys, return_index=True)
-        parts_xyz.append(xyz[first])
-        parts_k.append(keys[first])
-        parts_t.append(np.concatenate([c[1] for c in chunk])[first])
-        parts_i.append(np.concatenate([c[2] for c in chunk])[first])
-        chunk, n_chunk = [], 0
-
-    for k, sw in enumerate(sweeps):
+def _map_chunk(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], ks: range, voxel: float,
+               deskewed: bool) -> tuple[np.ndarray, ...]:
+    """Sweeps ``ks`` in the MAP frame, de-skewed with the motion between each one's pose and the
+    next, one point per voxel: (xyz, voxel keys, gps_time, intensity)."""
+    xyz, t, inten = [], [], []
+    for k in ks:
+        sw = sweeps[k]
         j = min(k + 1, len(poses) - 1)
         i = j - 1
         pts = sw.xyz.astype(np.float64)
         if sw.time is not None and deskewed:
             pts = deskew_between(pts, sw.time.astype(np.float64), times[j] - times[i], relative(poses[i], poses[j]))
-        R, p = poses[k][:3, :3], poses[k][:3, 3]
-        world = pts @ R.T + p
-        inten = sw.intensity if sw.intensity is not None else np.zeros(len(pts), np.float32)
-        chunk.append((world, np.full(len(pts), times[k]), inten))
-        n_chunk += len(pts)
-        if n_chunk > 2_000_000:
-            flush()
-        advance()
-    flush()
-    xyz = np.vstack(parts_xyz)
-    keys = np.concatenate(parts_k)
+        xyz.append(pts @ poses[k][:3, :3].T + poses[k][:3, 3])
+        t.append(np.full(len(pts), times[k]))
+        inten.append(sw.intensity if sw.intensity is not None else np.zeros(len(pts), np.float32))
+    xyz = np.vstack(xyz)
+    keys = voxel_keys(xyz, voxel)
+    _, first = np.unique(keys, return_index=True)
+    return xyz[first], keys[first], np.concatenate(t)[first], np.concatenate(inten)[first]
+
+
+def build_map(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], voxel: float,
+              deskewed: bool, advance=lambda n=1: None, chunk: int = 50) -> Cloud:
+    """All sweeps in the MAP frame, each de-skewed with the motion between its pose and the next,
+    one point per ``voxel`` (the first seen), gps_time = the sweep's time, intensity.
+
+    Chunks of ``chunk`` sweeps are built on two threads (numpy's loops release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..parallel import cpu_count
+
+    ranges = [range(a, min(a + chunk, len(sweeps))) for a in range(0, len(sweeps), chunk)]
+    parts = []
+    with ThreadPoolExecutor(max(1, min(2, cpu_count()))) as pool:
+        for ks, part in zip(ranges, pool.map(lambda ks: _map_chunk(times, poses, sweeps, ks, voxel, deskewed),
+                                               ranges)):
+            parts.append(part)
+            advance(len(ks))
+    xyz, keys, t, inten = (np.concatenate([p[c] for p in parts]) for c in range(4))
     _, first = np.unique(keys, return_index=True)
     first.sort()  # in the order seen (time order)
-    inten = np.concatenate(parts_i)[first]
-    attrs = {"gps_time": np.concatenate(parts_t)[first],
-             "intensity": np.clip(np.round(inten), 0, 65535).astype(np.uint16)}
+    attrs = {"gps_time": t[first], "intensity": np.clip(np.round(inten[first]), 0, 65535).astype(np.uint16)}
     return Cloud(xyz[first], attrs=attrs, source="odometry map")
 
 
 def odometry(log: Log, outdir: OutputDir, cfg: OdometryConfig, steps: Steps) -> OdometryResult:
     """Track, close loops, level, write trajectory.tum and map.laz into ``outdir``."""
     tr = track(log, cfg, steps, steps.log)
+    L, levelled = map_frame(tr, steps.log)
+    tr.poses = L[None] @ tr.poses
     poses = tr.poses
     closures = 0
     if cfg.loop_closure:
         from .loops import close_loops
         with steps.step("Loop closure"):
             poses, closures = close_loops(tr, cfg, steps.log)
-    L, levelled = map_frame(Tracked(tr.stamps, poses, tr.sweeps, tr.voxel, tr.deskewed, tr.imu), steps.log)
-    poses = L[None] @ poses
     write_tum(outdir.path("trajectory.tum"), tr.stamps, poses)
     with steps.step("Building map.laz", total=len(tr.sweeps)) as advance:
         cloud = build_map(tr.stamps, poses, tr.sweeps, cfg.map_voxel_m, tr.deskewed, advance)

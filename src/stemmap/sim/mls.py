@@ -26,7 +26,8 @@ Clock: ``CLOCK_START`` (1.7e9 s) at the first firing, for both topics and the ma
 
 The map (``map.laz``): every sweep's points placed with the true poses plus a drift (a smooth
 random walk of the pose error, largest ``drift_m`` in translation (z: a third of it) and
-``drift_deg`` in heading (roll/pitch: a fifth), from zero at the start), voxel-filtered at
+``drift_deg`` in heading (roll/pitch: a fifth), zero at the start and, as in a finished SLAM map
+whose loop was closed, back to zero where the loop ends), voxel-filtered at
 ``voxel_m`` (first point of each voxel), with gps_time and intensity, in the MAP frame.
 The poses the map was built with are in ``map_trajectory.tum``.
 
@@ -43,6 +44,7 @@ clock drift.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import time
@@ -61,6 +63,7 @@ from ..io.atomic import atomic_path, write_text
 from ..io.tum import write_tum
 from ..parallel import cpu_count
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
+from .pcap_out import PcapWriter
 from .rosbag_out import LogWriter
 from .scenarios import _csv, _no_step, check_options, clear_stations, write_truth_trees
 from .stand import build_stand
@@ -111,6 +114,7 @@ class MLSOptions:
     bark_mm: float | None = None
     branches: bool = True
     write_point_truth: bool = True      # map_truth.npz: kind and object of every map point
+    pcap: bool = False                  # also log.pcap: the same sweeps as a Velodyne capture (~1 MB per s of log)
     workers: int = 0                    # processes for the sweeps (0: one per core)
 
     def __post_init__(self):
@@ -262,12 +266,16 @@ def drift_model(rng: np.random.Generator, t_end: float, drift_m: float, drift_de
     """The map's pose error as a function of time: the integral of a slowly wandering error
     rate (odometry drift grows with the distance walked), zero at the start, scaled to at most
     ``drift_m`` (horizontal; z a third) and ``drift_deg`` (heading; roll, pitch a fifth).
+    The map is a finished SLAM map of a loop: its loop closure has brought the error back to
+    zero at ``t_end`` (a bridge: the drift minus its linear share of the end error), so what is
+    left is the residual between the loop's ends, largest halfway.
     Returns ``f(t) -> (n, 6)``: translation (m) and rotation vector (rad)."""
     knots = np.arange(0.0, t_end + 10.0, 10.0)
     rate = CubicSpline(knots, rng.standard_normal((len(knots), 6)) + rng.standard_normal(6))
     tt = np.linspace(0.0, t_end + 10.0, 2000)
     r = rate(tt)
     w = np.vstack([np.zeros(6), np.cumsum((r[1:] + r[:-1]) / 2 * np.diff(tt)[:, None], axis=0)])
+    w -= np.minimum(tt / t_end, 1.0)[:, None] * np.array([np.interp(t_end, tt, w[:, i]) for i in range(6)])
     inside = tt <= t_end
     sc_t = drift_m / max(np.linalg.norm(w[inside, :2], axis=1).max(), 1e-12)
     sc_r = np.radians(drift_deg) / max(np.abs(w[inside, 5]).max(), 1e-12)
@@ -320,8 +328,8 @@ def voxel_first(xyz: np.ndarray, voxel: float) -> np.ndarray:
 # ------------------------------------------------------------------ the scenario
 
 def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
-    """Simulate the ``mls-loop`` scenario into ``out_dir``: log_ros2/, log.bag, map.laz,
-    truth_trajectory.tum, map_trajectory.tum, truth_trees.csv, truth_saplings.csv,
+    """Simulate the ``mls-loop`` scenario into ``out_dir``: log_ros2/, log.bag (and log.pcap with
+    ``pcap``), map.laz, truth_trajectory.tum, map_trajectory.tum, truth_trees.csv, truth_saplings.csv,
     truth_ground.npz, truth_stations.csv, map_truth.npz, truth.json. Returns the summary."""
     if scenario != "mls-loop":
         raise StemmapError(f"unknown scenario {scenario!r}")
@@ -387,7 +395,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     rngs = r_scan.spawn(max(n_sweeps, 1))
     i_imu = 0
     with step(f"Walking the loop: {n_sweeps} sweeps", total=n_sweeps) as advance, \
-            LogWriter(out / "log_ros2", out / "log.bag") as log:
+            LogWriter(out / "log_ros2", out / "log.bag") as log, \
+            (PcapWriter(out / "log.pcap", sensor, CLOCK_START) if opt.pcap else contextlib.nullcontext()) as pcap:
         for k, xyz, inten, ring, tau, fj, world, kind, obj in _sweeps(n_sweeps, workers, (index, walk, sensor, rngs)):
             t0 = k * sensor.period_s
             first = float(tau.min()) if len(tau) else 0.0
@@ -398,6 +407,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
                         opt.accel_noise_m_s2 ** 2)
                 i_imu += 1
             log.cloud(CLOCK_START + t_rec, CLOCK_START + stamp, xyz, inten, ring, (tau - first).astype(np.float32))
+            if pcap is not None:
+                pcap.sweep(k, xyz, inten, ring, fj)
             stamps.append(stamp)
             n_points.append(len(xyz))
             # the map: true firing pose + the drift of this sweep
@@ -421,6 +432,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
                     opt.accel_noise_m_s2 ** 2)
             i_imu += 1
         counts = dict(log.counts)
+        if pcap is not None:
+            counts["pcap"] = dict(pcap.counts)
 
     with step("Writing the map"):
         xyz = np.concatenate(parts.pop("xyz")) if n_sweeps else np.zeros((0, 3))
@@ -500,6 +513,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
              "truth_ground": "truth_ground.npz", "truth_stations": "truth_stations.csv", "truth_json": "truth.json"}
     if opt.write_point_truth:
         names["map_truth"] = "map_truth.npz"
+    if opt.pcap:
+        names["log_pcap"] = "log.pcap"
     summary["paths"] = {k: str(out / v) for k, v in names.items()}
     return summary
 

@@ -43,6 +43,9 @@ SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these
 MAX_REL_RMSE = 0.2  # a fit residual beyond 20 % of the radius is a blob, not a trunk
 MAX_INSIDE_FRACTION = 0.01  # slice points deep inside the circle (< 0.6 r), relative to the
 # inliers: a trunk is opaque, a bush's front (which can look like an arc) has depth behind it
+RING_INSIDE_FRACTION = 0.03  # the same for a closed ring (arc ≥ RING_ARC_DEG, seen from all
+# sides, never a bush's front): a map's few-cm ghost outlines put some points inside
+RING_ARC_DEG = 270.0
 _sum = np.add.reduce  # ndarray.sum without its Python wrapper (the same pairwise sum)
 
 
@@ -512,16 +515,16 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
     if radii.max() - radii.min() > 0.35 * median(radii) + 0.01:  # partial arcs: loose radii
         return None
     n_inl = int(sum(c.n for c in good))
+    arc = max(c.arc_deg for c in good)
+    if arc < MIN_ARC_DEG or n_inl < min_points:
+        return None
     # empty inside: slice points well within the circle (per sub-slice centre)
     inside = 0
     for c, (z0, z1) in zip(subs, zip(edges[:-1], edges[1:])):
         if c is not None:
             q = all_pts[all_tree.query_ball_point([c.cx, c.cy], 0.6 * c.r)]
             inside += int(((q[:, 2] >= z0) & (q[:, 2] < z1)).sum())
-    if n_inl < min_points or inside > max(2, MAX_INSIDE_FRACTION * n_inl):
-        return None
-    arc = max(c.arc_deg for c in good)
-    if arc < MIN_ARC_DEG:
+    if inside > max(2, (RING_INSIDE_FRACTION if arc >= RING_ARC_DEG else MAX_INSIDE_FRACTION) * n_inl):
         return None
     return StemCandidate(float(median([c.cx for c in good])), float(median([c.cy for c in good])),
                          float(median(radii)), n_inl,
