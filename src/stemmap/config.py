@@ -103,6 +103,10 @@ class OdometryConfig(_Section):
     use_imu: bool = Field(True, description="use the gyro's rotation as the initial guess and for de-skewing, and gravity to level the map")
     map_voxel_m: float = Field(0.01, gt=0, description="map.laz keeps one point per voxel of this size, m")
     loop_closure: bool = Field(True, description="close loops with stems as landmarks and a pose graph")
+    loop_submap_m: float = Field(3.0, gt=0, description="loop closure: the walk is cut into submaps of this length walked, each giving a stem map at breast height, m")
+    loop_search_m: float = Field(8.0, gt=0, description="loop closure: submaps the odometry puts closer than this, and walked far apart, are matched, m")
+    loop_min_pairs: int = Field(5, ge=3, description="loop closure: fewest paired stems for a loop constraint")
+    loop_max_drift: float = Field(0.05, gt=0, description="loop closure: a match is rejected when it departs from the odometry by more than this fraction of the distance walked between the submaps (+ a submap length)")
 
 
 class Config(_Section):
