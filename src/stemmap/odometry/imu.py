@@ -22,6 +22,7 @@ class Gyro:
         self.s = samples
         self.bias = np.zeros(3)
         self.bias_rate = bias_rate
+        self._last = None  # (t0, t1, bias) → the last rotations()
 
     def rotations(self, t0: float, t1: float) -> tuple[np.ndarray, Rotation]:
         """Knot times in [t0, t1] and the orientation of the sensor at each knot relative to its
@@ -32,13 +33,19 @@ class Gyro:
         knots = knots[np.concatenate([[True], np.diff(knots) > 0])]
         if len(knots) < 2:
             return np.array([t0, t0 + 1e-9]), Rotation.identity(2)
+        key = (t0, t1, *self.bias)
+        if self._last is not None and self._last[0] == key:  # increment and update_bias ask twice
+            return self._last[1]
         mid = 0.5 * (knots[1:] + knots[:-1])
         w = np.column_stack([np.interp(mid, t, self.s.gyro[:, k]) for k in range(3)]) - self.bias
-        steps = Rotation.from_rotvec(w * np.diff(knots)[:, None])
-        cum = [Rotation.identity()]
-        for r in steps:  # ~20 samples per sweep: a short loop
-            cum.append(cum[-1] * r)
-        return knots, Rotation.concatenate(cum)
+        steps = Rotation.from_rotvec(w * np.diff(knots)[:, None]).as_matrix()
+        cum = np.empty((len(knots), 3, 3))
+        cum[0] = np.eye(3)
+        for k, r in enumerate(steps):  # ~20 samples per sweep: a short loop of 3×3 products
+            cum[k + 1] = cum[k] @ r
+        out = knots, Rotation.from_matrix(cum)
+        self._last = (key, out)
+        return out
 
     def increment(self, t0: float, t1: float) -> np.ndarray:
         """The rotation from the sensor's frame at t0 to its frame at t1 (3×3)."""

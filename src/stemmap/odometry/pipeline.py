@@ -189,15 +189,23 @@ def map_frame(tr: Tracked, warn: Callable[[str], None]) -> tuple[np.ndarray, boo
 
 
 def voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    """One int64 per voxel (21 bits per axis: ±10 km at 1 cm)."""
-    k = np.floor(xyz / voxel).astype(np.int64) + (1 << 20)
-    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    """One int64 per voxel (21 bits per axis: ±10 km at 1 cm), column by column (no (N, 3)
+    temporaries)."""
+    key = np.zeros(len(xyz), np.int64)
+    for axis, shift in ((0, 42), (1, 21), (2, 0)):
+        c = xyz[:, axis] / voxel
+        np.floor(c, out=c)
+        k = c.astype(np.int64)
+        k += 1 << 20
+        k <<= shift
+        key |= k
+    return key
 
 
 def _map_chunk(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], ks: range, voxel: float,
                deskewed: bool) -> tuple[np.ndarray, ...]:
     """Sweeps ``ks`` in the MAP frame, de-skewed with the motion between each one's pose and the
-    next, one point per voxel: (xyz, voxel keys, gps_time, intensity)."""
+    next: (xyz, voxel keys, gps_time, intensity)."""
     xyz, t, inten = [], [], []
     for k in ks:
         sw = sweeps[k]
@@ -210,17 +218,16 @@ def _map_chunk(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], 
         t.append(np.full(len(pts), times[k]))
         inten.append(sw.intensity if sw.intensity is not None else np.zeros(len(pts), np.float32))
     xyz = np.vstack(xyz)
-    keys = voxel_keys(xyz, voxel)
-    _, first = np.unique(keys, return_index=True)
-    return xyz[first], keys[first], np.concatenate(t)[first], np.concatenate(inten)[first]
+    return xyz, voxel_keys(xyz, voxel), np.concatenate(t), np.concatenate(inten)
 
 
 def build_map(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], voxel: float,
               deskewed: bool, advance=lambda n=1: None, chunk: int = 50) -> Cloud:
     """All sweeps in the MAP frame, each de-skewed with the motion between its pose and the next,
-    one point per ``voxel`` (the first seen), gps_time = the sweep's time, intensity.
+    one point per ``voxel``, in time order, gps_time = the sweep's time, intensity.
 
-    Chunks of ``chunk`` sweeps are built on two threads (numpy's loops release the GIL)."""
+    Chunks of ``chunk`` sweeps are built on two threads (numpy's loops release the GIL); one
+    sort of the voxel keys then keeps a point of each voxel."""
     from concurrent.futures import ThreadPoolExecutor
 
     from ..parallel import cpu_count
@@ -232,11 +239,18 @@ def build_map(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], v
                                                ranges)):
             parts.append(part)
             advance(len(ks))
-    xyz, keys, t, inten = (np.concatenate([p[c] for p in parts]) for c in range(4))
-    _, first = np.unique(keys, return_index=True)
-    first.sort()  # in the order seen (time order)
-    attrs = {"gps_time": t[first], "intensity": np.clip(np.round(inten[first]), 0, 65535).astype(np.uint16)}
-    return Cloud(xyz[first], attrs=attrs, source="odometry map")
+    keys = np.concatenate([p[1] for p in parts])
+    order = np.argsort(keys)
+    ks = keys[order]
+    head = np.ones(len(ks), bool)
+    np.not_equal(ks[1:], ks[:-1], out=head[1:])
+    keep = np.sort(order[head])  # a point of each voxel, in the order seen (time order)
+    del keys, order, ks, head
+    xyz = np.vstack([p[0] for p in parts])[keep]
+    t = np.concatenate([p[2] for p in parts])[keep]
+    inten = np.concatenate([p[3] for p in parts])[keep]
+    attrs = {"gps_time": t, "intensity": np.clip(np.round(inten), 0, 65535).astype(np.uint16)}
+    return Cloud(xyz, attrs=attrs, source="odometry map")
 
 
 def odometry(log: Log, outdir: OutputDir, cfg: OdometryConfig, steps: Steps) -> OdometryResult:
