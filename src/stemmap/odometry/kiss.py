@@ -16,14 +16,14 @@ _NO_TIMES = np.zeros(0)
 
 
 def auto_voxel(ranges: np.ndarray, icp_range: float) -> float:
-    """A map voxel from the ranges seen: twice KISS-ICP's ratio (max range / 100) applied to the
-    range the sensor actually sees (the 95th percentile, within the ICP's range), within
-    0.25 … 1.0 m. A forest seen to 25 m gets 0.5 m voxels: on the simulated walks these were
-    both twice as fast and more accurate than 0.25 m (ATE 2.6 vs 3.0 cm over a 103 m loop;
-    KISS-ICP's own rule for a 100 m sensor would give 1 m)."""
+    """A map voxel from the ranges seen: KISS-ICP's rule (max range / 100) applied to the range
+    the sensor actually sees (the 95th percentile, within the ICP's range), within 0.2 … 1.0 m:
+    a forest seen to 25 m gets 0.25 m voxels, which keep several points across a stem. (0.5 m
+    voxels run 1.7x faster with as small an ATE, but the map's stems come out smeared: on the
+    simulated walk 45/56 trees and a DBH RMSE of 2 cm, against 55-56/56 and 0.6-1.1 cm.)"""
     ranges = ranges[ranges <= icp_range]
     r95 = float(np.percentile(ranges, 95)) if len(ranges) else icp_range
-    return float(np.clip(r95 / 50.0, 0.25, 1.0))
+    return float(np.clip(r95 / 100.0, 0.2, 1.0))
 
 
 def kiss_config(cfg: OdometryConfig, voxel: float):
