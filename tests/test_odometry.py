@@ -342,3 +342,22 @@ def test_decoder_needs_xyz():
     rec = np.zeros(3, dtype={"names": ["x", "y"], "formats": ["<f4", "<f4"], "offsets": [0, 4], "itemsize": 8})
     with pytest.raises(StemmapError, match=r"x\.bag: point clouds have no z field"):
         CloudDecoder(Path("x.bag")).decode(_msg(rec, [("x", 0, 7), ("y", 4, 7)], T0))
+
+
+def test_failed_inventory_after_odometry_keeps_its_files(walk_log, tmp_path):
+    """`odometry --inventory` whose inventory finds nothing: one-line error naming what was kept,
+    and trajectory.tum and map.laz stay (nothing already written is lost)."""
+    from typer.testing import CliRunner
+
+    from stemmap.cli import app
+
+    cfg = tmp_path / "no_trees.toml"
+    cfg.write_text("[stems]\nmin_dbh_cm = 140.0\n")  # no stem of the synthetic forest is that thick
+    out = tmp_path / "odo"
+    res = CliRunner().invoke(app, ["odometry", str(walk_log / "log_ros2"), "-o", str(out), "--inventory",
+                                   "--config", str(cfg), "-q"])
+    assert res.exit_code == 1
+    assert "the inventory of the map failed" in res.output and "are kept in" in res.output
+    assert "Traceback" not in res.output
+    assert (out / "trajectory.tum").stat().st_size > 0 and (out / "map.laz").stat().st_size > 0
+    assert not (out / "trees.csv").exists()

@@ -187,8 +187,13 @@ def odometry(
         if run_inventory:
             from .pipeline import inventory as run
             cfg.measure.divergence_mrad = divergence_mrad
-            inv = run([out_dir / "map.laz"], out_dir, cfg, force=True, quiet=quiet,
-                      trajectory=out_dir / "trajectory.tum")
+            try:
+                inv = run([out_dir / "map.laz"], out_dir, cfg, force=True, quiet=quiet,
+                          trajectory=out_dir / "trajectory.tum")
+            except StemmapError as exc:  # the odometry's files stay: say so
+                _written(written, out_dir)
+                raise StemmapError(f"the inventory of the map failed ({exc}); the odometry's "
+                                   f"{', '.join(p.name for p in written)} are kept in {out_dir}") from None
             p = inv.summary["plot"]
             out.print(f"{inv.summary['n_trees']} trees, {p['stems_per_ha']:.0f} stems/ha, "
                       f"basal area {p['basal_area_m2_per_ha']:.1f} m²/ha", highlight=False)
