@@ -28,7 +28,7 @@ the next, as in a real capture.
 """
 from __future__ import annotations
 
-import os
+import contextlib
 import struct
 import time as _time
 from pathlib import Path
@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import StemmapError
+from ..io.atomic import atomic_path
 from .velodyne import LASER_OF_RING, VLP16
 
 DATA_PORT = 2368
@@ -135,9 +136,9 @@ class PcapWriter:
         self.counts = {"data": 0, "position": 0, "returns": 0}
         self._data_head = np.frombuffer(udp_frame_header(DATA_PORT, PACKET_BYTES), np.uint8)
         self._pos_head = np.frombuffer(udp_frame_header(POSITION_PORT, POSITION_BYTES), np.uint8)
-        self.tmp = self.path.with_name(f".{self.path.name}.part{os.getpid()}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = open(self.tmp, "wb")
+        self._stack = contextlib.ExitStack()  # the project's atomic write: renamed on a clean close
+        self.tmp = self._stack.enter_context(atomic_path(self.path))
+        self.f = self._stack.enter_context(open(self.tmp, "wb"))
         self.f.write(pcap_header())
 
     # ------------------------------------------------------------ input
@@ -228,8 +229,7 @@ class PcapWriter:
 
     def close(self) -> None:
         self._flush(whole_only=False)
-        self.f.close()
-        os.replace(self.tmp, self.path)
+        self._stack.close()
 
     def __enter__(self):
         return self
@@ -238,9 +238,7 @@ class PcapWriter:
         if exc_type is None:
             self.close()
         else:
-            self.f.close()
-            if self.tmp.exists():
-                self.tmp.unlink()
+            self._stack.__exit__(exc_type, exc, tb)  # the partial file is removed
         return False
 
 
