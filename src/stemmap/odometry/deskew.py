@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .poses import rotate_points
+from .poses import relative, rotate_points
 
 
 def deskew(xyz: np.ndarray, time: np.ndarray, period: float, rotvec: np.ndarray, translation: np.ndarray,
@@ -27,3 +27,18 @@ def deskew_between(xyz: np.ndarray, time: np.ndarray, period: float, delta: np.n
     from scipy.spatial.transform import Rotation
 
     return deskew(xyz, time, period, Rotation.from_matrix(delta[:3, :3]).as_rotvec(), delta[:3, 3])
+
+
+def deskewed_sweep(sweep, k: int, times: np.ndarray, poses: np.ndarray, deskewed: bool,
+                   keep: np.ndarray | None = None) -> np.ndarray:
+    """Sweep ``k``'s points (``keep`` of them), float64, in the sensor frame at its stamp:
+    de-skewed with the motion from its pose to the next (the last sweep: from the previous one)
+    when it has per-point times and ``deskewed``; the map's and the loop closure's submaps' step."""
+    pts = sweep.xyz if keep is None else sweep.xyz[keep]
+    pts = pts.astype(np.float64)
+    if sweep.time is None or not deskewed:
+        return pts
+    j = min(k + 1, len(poses) - 1)
+    i = j - 1
+    t = (sweep.time if keep is None else sweep.time[keep]).astype(np.float64)
+    return deskew_between(pts, t, times[j] - times[i], relative(poses[i], poses[j]))

@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 from ..config import Config, OdometryConfig
 from ..errors import RegistrationError
 from ..register.constellation import match_constellations
+from ..stems.detect import voxel_downsample
 from ..stems.station_map import StemMap, station_map
 
 RANGE_M = 12.0  # returns farther from the sensor are left out of the submaps (few hit a trunk), m
@@ -154,24 +155,18 @@ def ground_grid(xyz: np.ndarray, cell: float = GROUND_CELL_M) -> Ground:
 def submap_points(tracked, idx: np.ndarray, frame: np.ndarray, max_sweeps: int = MAX_SWEEPS) -> np.ndarray:
     """The returns within ``RANGE_M`` of the sensor of (at most ``max_sweeps`` of) the sweeps
     ``idx``, de-skewed with the motion to the next pose, in the levelled frame ``frame``."""
-    from .deskew import deskew_between
+    from .deskew import deskewed_sweep
 
     if len(idx) > max_sweeps:
         idx = idx[np.unique(np.round(np.linspace(0, len(idx) - 1, max_sweeps)).astype(int))]
     c, s = np.cos(frame[3]), np.sin(frame[3])
     Rf = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])  # MAP → frame
-    poses, stamps, n = tracked.poses, tracked.stamps, len(tracked.poses)
+    poses, stamps = tracked.poses, tracked.stamps
     parts = []
     for k in idx:
         sw = tracked.sweeps[k]
-        p = sw.xyz
-        near = np.einsum("ij,ij->i", p, p) <= RANGE_M ** 2
-        p = p[near].astype(np.float64)
-        if sw.time is not None and tracked.deskewed:
-            j = min(k + 1, n - 1)
-            i = j - 1
-            p = deskew_between(p, sw.time[near].astype(np.float64), stamps[j] - stamps[i],
-                               np.linalg.inv(poses[i]) @ poses[j])
+        near = np.einsum("ij,ij->i", sw.xyz, sw.xyz) <= RANGE_M ** 2
+        p = deskewed_sweep(sw, k, stamps, poses, tracked.deskewed, near)
         P = poses[k]
         parts.append(p @ (Rf @ P[:3, :3]).T + Rf @ (P[:3, 3] - frame[:3]))
     return np.vstack(parts) if parts else np.zeros((0, 3))
@@ -187,15 +182,6 @@ def plan_submaps(poses: np.ndarray, walked: np.ndarray, length: float) -> list[S
     return out
 
 
-def thin(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    """One point per voxel (the first)."""
-    k = np.floor(xyz / voxel).astype(np.int64)
-    k -= k.min(0)
-    dims = k.max(0) + 1
-    _, first = np.unique((k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2], return_index=True)
-    return xyz[np.sort(first)]
-
-
 def fill_submap(sub: Submap, tracked, stem_cfg: Config, voxel: float) -> Submap:
     """Step 1b: the submap's points, ground grid, stem map and thinned cloud."""
     if sub.stems is not None:
@@ -208,7 +194,7 @@ def fill_submap(sub: Submap, tracked, stem_cfg: Config, voxel: float) -> Submap:
     hag = xyz[:, 2] - sub.ground.z_at(xyz[:, :2])
     keep = np.isfinite(hag) & (hag >= BAND_M[0]) & (hag <= BAND_M[1])
     sub.stems = station_map(xyz[keep], hag[keep], stem_cfg)
-    sub.cloud = thin(xyz, voxel)
+    sub.cloud = voxel_downsample(xyz, voxel)[0]
     return sub
 
 

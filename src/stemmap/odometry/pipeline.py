@@ -18,7 +18,7 @@ from ..io.atomic import OutputDir
 from ..io.las import write_las
 from ..io.rosbag import ImuSamples, Log
 from ..progress import Steps
-from .deskew import deskew, deskew_between
+from .deskew import deskew, deskewed_sweep
 from .imu import Gyro, gravity_up, levelling
 from .kiss import Kiss, auto_voxel
 from .poses import motion_vectors, relative, write_tum
@@ -209,11 +209,7 @@ def _map_chunk(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], 
     xyz, t, inten = [], [], []
     for k in ks:
         sw = sweeps[k]
-        j = min(k + 1, len(poses) - 1)
-        i = j - 1
-        pts = sw.xyz.astype(np.float64)
-        if sw.time is not None and deskewed:
-            pts = deskew_between(pts, sw.time.astype(np.float64), times[j] - times[i], relative(poses[i], poses[j]))
+        pts = deskewed_sweep(sw, k, times, poses, deskewed)
         xyz.append(pts @ poses[k][:3, :3].T + poses[k][:3, 3])
         t.append(np.full(len(pts), times[k]))
         inten.append(sw.intensity if sw.intensity is not None else np.zeros(len(pts), np.float32))
