@@ -47,8 +47,8 @@ SYNC_TOLERANCE_S = 1.0  # device and capture clocks this close: the device's is 
 SEQUENCE_S = 55.296e-6  # one firing sequence of the 16 lasers
 DUAL_RETURN = 0x39      # return mode byte 1204: 12 sequences per packet instead of 24
 
-_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": ("<", 1e-6), b"\xa1\xb2\xc3\xd4": (">", 1e-6),
-               b"\x4d\x3c\xb2\xa1": ("<", 1e-9), b"\xa1\xb2\x3c\x4d": (">", 1e-9)}
+#: libpcap magic → byte order (µs and ns stamps; dpkt reads both)
+_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">", b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 
 
@@ -69,8 +69,7 @@ class _Capture:
             self.kind = "pcap"
             if len(head) < 24:
                 raise InputError(path, f"truncated PCAP: the file ends inside its 24-byte header ({len(head)} bytes)")
-            self.order, self.tick = _PCAP_MAGIC[head[:4]]
-            self.link = struct.unpack(self.order + "I", head[20:24])[0] & 0xFFFF
+            self.order = _PCAP_MAGIC[head[:4]]
             self.n_records = self._walk_pcap()
         elif head[:4] == _PCAPNG_MAGIC:
             self.kind = "pcapng"
@@ -122,30 +121,17 @@ class _Capture:
                                     "capture or copy")
 
     def records(self) -> Iterator[tuple[float, int, bytes]]:
-        if self.kind == "pcapng":
-            yield from self._records_pcapng()
-            return
-        hdr = struct.Struct(self.order + "IIII")
-        with open(self.path, "rb") as f:
-            f.seek(24)
-            while True:
-                rec = f.read(16)
-                if len(rec) < 16:
-                    return
-                sec, frac, caplen, _ = hdr.unpack(rec)
-                yield sec + frac * self.tick, self.link, f.read(caplen)
-
-    def _records_pcapng(self):
+        """(capture time s, link type, frame) of every packet, read by dpkt (libpcap or pcapng)."""
         import dpkt
 
         with open(self.path, "rb") as f:
             try:
-                reader = dpkt.pcapng.Reader(f)
+                reader = dpkt.pcapng.Reader(f) if self.kind == "pcapng" else dpkt.pcap.Reader(f)
                 link = reader.datalink()
                 for ts, buf in reader:
                     yield float(ts), link, bytes(buf)
             except (ValueError, dpkt.dpkt.UnpackError) as exc:
-                raise InputError(self.path, f"not a readable pcapng capture ({exc})") from None
+                raise InputError(self.path, f"not a readable {self.kind} capture ({exc})") from None
 
 
 def udp_payload(frame: bytes, link: int) -> tuple[bytes, int, bytes] | None:
