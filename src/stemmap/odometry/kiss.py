@@ -5,6 +5,13 @@ and de-skews with ``last_delta``; it has no initial-guess argument. We feed it p
 already de-skewed (its ``data.deskew`` off, empty timestamps) and, where the gyro measured the
 rotation of the step, put that rotation into ``last_delta`` before registering, so that the
 prediction (the ICP's initial guess and the adaptive threshold's model deviation) uses it.
+
+The local map keeps KISS-ICP's resolution (``voxel``), which a stem needs; the points that are
+registered against it (KISS-ICP: one per 1.5 voxels) are thinned to one per ``SOURCE_VOXELS``
+voxels, and the ICP stops after ``ITERATIONS``: the gyro's prediction leaves little to
+correct. On the simulated walks (0.25 m voxels) this ran 1.7x faster than KISS-ICP's 1.5
+voxels and 10 iterations (29-30 s against 52-58 s for 97-100 s walks) with the same ATE
+(1.9-2.6 cm) and stems; thinning the map itself to 0.5 m smeared the stems (45/56 trees).
 """
 from __future__ import annotations
 
@@ -13,6 +20,8 @@ import numpy as np
 from .settings import OdometryConfig
 
 _NO_TIMES = np.zeros(0)
+SOURCE_VOXELS = 4.0  # the registered points: one per this many map voxels (KISS-ICP: 1.5)
+ITERATIONS = 7  # the ICP's most iterations per sweep (KISS-ICP: 500)
 
 
 def auto_voxel(ranges: np.ndarray, icp_range: float) -> float:
@@ -37,7 +46,7 @@ def kiss_config(cfg: OdometryConfig, voxel: float):
     # fewer points per voxel and iterations than KISS-ICP's 20 and 500: faster, no less
     # accurate on a walk (the prediction is close)
     kc.mapping.max_points_per_voxel = 4
-    kc.registration.max_num_iterations = 10
+    kc.registration.max_num_iterations = ITERATIONS
     # walking speed: the prediction errs by centimetres, not the car's metres (KISS-ICP's defaults
     # 2.0 m and 0.1 m keep the correspondence distance at 6 m for a whole walk)
     kc.adaptive_threshold.initial_threshold = 0.5
@@ -45,14 +54,27 @@ def kiss_config(cfg: OdometryConfig, voxel: float):
     return kc
 
 
+def _kiss_icp_class():
+    from kiss_icp.kiss_icp import KissICP
+    from kiss_icp.voxelization import voxel_down_sample
+
+    class SparseSourceKissICP(KissICP):
+        """KissICP with the registered points thinned to ``SOURCE_VOXELS`` map voxels."""
+
+        def voxelize(self, iframe):
+            frame_downsample = voxel_down_sample(iframe, self.config.mapping.voxel_size * 0.5)
+            source = voxel_down_sample(frame_downsample, self.config.mapping.voxel_size * SOURCE_VOXELS)
+            return source, frame_downsample
+
+    return SparseSourceKissICP
+
+
 class Kiss:
     """One KISS-ICP odometry; ``register`` returns the sensor's pose at the sweep's stamp."""
 
     def __init__(self, cfg: OdometryConfig, voxel: float):
-        from kiss_icp.kiss_icp import KissICP
-
         self.voxel = voxel
-        self.icp = KissICP(kiss_config(cfg, voxel))
+        self.icp = _kiss_icp_class()(kiss_config(cfg, voxel))
 
     @property
     def last_delta(self) -> np.ndarray:

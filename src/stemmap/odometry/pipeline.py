@@ -209,8 +209,8 @@ def _map_chunk(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], 
     xyz, t, inten = [], [], []
     for k in ks:
         sw = sweeps[k]
-        pts = deskewed_sweep(sw, k, times, poses, deskewed)
-        xyz.append(pts @ poses[k][:3, :3].T + poses[k][:3, 3])
+        pts = deskewed_sweep(sw, k, times, poses, deskewed, into=poses[k])
+        xyz.append(pts)
         t.append(np.full(len(pts), times[k]))
         inten.append(sw.intensity if sw.intensity is not None else np.zeros(len(pts), np.float32))
     xyz = np.vstack(xyz)
@@ -240,9 +240,12 @@ def build_map(times: np.ndarray, poses: np.ndarray, sweeps: list[StoredSweep], v
     ks = keys[order]
     head = np.ones(len(ks), bool)
     np.not_equal(ks[1:], ks[:-1], out=head[1:])
-    keep = np.sort(order[head])  # a point of each voxel, in the order seen (time order)
+    keep = np.zeros(len(keys), bool)  # a point of each voxel, in the order seen (time order)
+    keep[order[head]] = True
     del keys, order, ks, head
-    xyz = np.vstack([p[0] for p in parts])[keep]
+    bounds = np.cumsum([0] + [len(p[1]) for p in parts])
+    xyz = np.vstack([np.compress(keep[a:b], p[0], axis=0)  # (a boolean index of an (N, 3) is 8x slower)
+                     for p, a, b in zip(parts, bounds[:-1], bounds[1:])])
     t = np.concatenate([p[2] for p in parts])[keep]
     inten = np.concatenate([p[3] for p in parts])[keep]
     attrs = {"gps_time": t, "intensity": np.clip(np.round(inten), 0, 65535).astype(np.uint16)}
