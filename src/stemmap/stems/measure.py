@@ -46,7 +46,7 @@ from ..inventory import Tree
 from ..parallel import Background, map_items
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
-from .section import (OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_from_section,
+from .section import (AROUND_M, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
                       strong_returns)
 from .detect import StemCandidate, opaque_ransac, refine_circle
 from .reference import ReferenceDBH, auto_threshold, reference_dbh
@@ -422,8 +422,8 @@ def section_start(sm: StemMeasurement, taper: float, hb: float) -> float:
 def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
                 intensity: np.ndarray | None = None, source: np.ndarray | None = None,
                 rough: bool = False) -> Circle | None:
-    """Step 3h: the breast-height circle with the radius from the section above it
-    (:mod:`.section`: many slabs, a common ovality where the arcs allow it; weak returns at
+    """Step 3h: the breast-height circle with the radius from the section around it, or above
+    it where undergrowth spoils the one around it (:mod:`.section`: many slabs, a common ovality where the arcs allow it; weak returns at
     the silhouettes left out when the cloud has intensities), started from the breast-height
     radius or, for a ``rough`` breast-height fit, from ``section_start``; None when the taper
     that carries the radii down is unknown or the section gives no DBH."""
@@ -433,15 +433,15 @@ def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: 
     hb = m.breast_height_m
     r0 = section_start(sm, taper, hb) if rough else sm.dbh.r
     h = xyz[sm.column, 2] - sm.axis.z0
-    lo, hi = hb + SECTION_M[0] - SLICE_STEP_M, hb + SECTION_M[1] + SLICE_STEP_M
+    lo, hi = hb + AROUND_M[0] - SLICE_STEP_M, hb + SECTION_M[1] + SLICE_STEP_M
     col = sm.column[(h >= lo) & (h <= hi)]
     d = np.hypot(*(xyz[col, :2] - sm.axis.xy(xyz[col, 2] - sm.axis.z0)).T)
     col = col[d <= 1.4 * r0 + 0.05]  # the stem's section, not the branches around it
     strong = strong_returns(None if intensity is None else intensity[col],
                             None if source is None else source[col])
     p = xyz[col] if strong is None else xyz[col[strong]]
-    fit = dbh_from_section(p, sm.axis, r0, taper, hb, sm.band, m.outlier_sigma,
-                           OVAL_MIN_ARC_DEG if strong is None else 0.0)
+    fit = dbh_around_breast_height(p, sm.axis, r0, taper, hb, sm.band, m.outlier_sigma,
+                                   OVAL_MIN_ARC_DEG if strong is None else 0.0)
     if fit is None:
         return None
     c = sm.dbh

@@ -21,6 +21,13 @@ local curvature of whatever arc the stations saw. The section above it holds man
    ``OVAL_MIN_ARC_DEG``, since the blooming would otherwise pass for ovality.
 3. ``dbh_from_section`` — the radii carried down to breast height along the stem's taper; the
    median is the DBH radius.
+4. ``dbh_around_breast_height`` — the same section taken ``AROUND_M`` breast height, where the
+   taper's errors cancel and a basal swell is measured, not extrapolated (the section above
+   alone ran 0.3–0.6 cm low on the simulated handheld maps); it is used where the stem was seen
+   all round there (``AROUND_MIN_ARC_DEG``: a walk round the tree; partial arcs from a few
+   stations are better served by the longer section above) and it is not more than ``SPOILT``
+   wider than the section above, a sign of the undergrowth or a shrub at breast height (which
+   only ever widens a circle).
 
 ``strong_returns`` leaves out beforehand the returns of beams that were only partly on the
 bark or grazed it — at the silhouette edges, where the beam footprint makes a stem look wider
@@ -38,6 +45,9 @@ from .axis import StemAxis, axis_frame
 from .detect import fast_median, refine_circle
 
 SECTION_M = (0.3, 2.5)  # the slabs' span above breast height, m
+AROUND_M = (-0.5, 0.5)  # the slabs' span around breast height, m
+AROUND_MIN_ARC_DEG = 270.0  # the section around breast height needs the stem seen this far round, degrees
+SPOILT = 0.05  # the section around breast height is spoilt when it is this much (relative) wider than the one above
 SLICE_STEP_M = 0.1  # spacing (and thickness) of the slabs along the axis, m
 MAX_STRAY = 0.2  # a slab radius farther than this (relative) from the prediction is dropped
 MIN_SLABS = 3
@@ -85,10 +95,10 @@ class SectionFit(NamedTuple):
 
 
 def section_circles(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                    k: float) -> Slabs:
-    """Step 1: circles of the perpendicular slabs above breast height."""
+                    k: float, span: tuple[float, float] = SECTION_M) -> Slabs:
+    """Step 1: circles of the perpendicular slabs ``span`` m from breast height."""
     s, uv, _, _ = axis_frame(p, axis, hb)
-    offsets = np.arange(SECTION_M[0], SECTION_M[1] + 1e-9, SLICE_STEP_M)
+    offsets = np.arange(span[0], span[1] + 1e-9, SLICE_STEP_M)
     slab = np.floor((s - offsets[0]) / SLICE_STEP_M + 0.5).astype(np.int64)
     slab[(slab < 0) | (slab >= len(offsets))] = -1
     fits, used, sid = [], [], np.full(len(p), -1)
@@ -168,10 +178,11 @@ def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, ban
 
 
 def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
-    """Step 3: the breast-height radius from the section above it; None with fewer than
-    ``MIN_SLABS`` slabs."""
-    sl = section_circles(p, axis, r_bh, taper, hb, band, k)
+                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG,
+                     span: tuple[float, float] = SECTION_M) -> SectionFit | None:
+    """Step 3: the breast-height radius from the section ``span`` m from breast height; None
+    with fewer than ``MIN_SLABS`` slabs."""
+    sl = section_circles(p, axis, r_bh, taper, hb, band, k, span)
     if len(sl.circles) < MIN_SLABS:
         return None
     circles = sl.circles
@@ -183,3 +194,16 @@ def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, h
             circles = fit[0]
     return SectionFit(float(np.median(circles[:, 2] - taper * sl.offsets)), arc, int(sl.n.sum()),
                       float(np.sqrt(np.mean(sl.rmse ** 2))))
+
+
+def dbh_around_breast_height(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float,
+                             band: float, k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
+    """Step 4: the section around breast height where it was seen all round and is not spoilt,
+    else the section above it
+    (None when the section above gives none: nothing to tell a spoilt section by)."""
+    above = dbh_from_section(p, axis, r_bh, taper, hb, band, k, min_oval_arc_deg, SECTION_M)
+    around = dbh_from_section(p, axis, r_bh, taper, hb, band, k, min_oval_arc_deg, AROUND_M)
+    if (above is not None and around is not None and around.arc_deg >= AROUND_MIN_ARC_DEG
+            and around.r <= (1 + SPOILT) * above.r):
+        return around
+    return above
