@@ -364,6 +364,31 @@ def test_stem_hidden_at_breast_height_found_above():
         assert abs(t.dbh_cm - tr["dbh_cm"]) <= 0.8, (tr, t.dbh_cm)
 
 
+def test_rough_shrub_front_beside_a_hidden_stem_does_not_hide_it_from_the_upper_slices():
+    """A shrub's front that looks like a rough arc at breast height, beside a stem hidden there,
+    is rejected as rough BEFORE the upper slices leave out the surroundings of the stems found
+    at breast height: the hidden stem is found above (it was lost when the rough arc was
+    rejected only at the end)."""
+    sc = Scene(seed=15, spacing=0.015)
+    others = [sc.stem(x, y, d, 14.0, stations=FULL, noise=0.003, h_visible=6.0)
+              for x, y, d in [(-3, -3, 22.0), (3, -2, 26.0), (-2, 3, 30.0), (2.5, 2.5, 28.0)]]
+    sc.stem(0.0, 0.0, 32.0, 14.0, stations=FULL, noise=0.003, h_visible=6.0)
+    stem = sc.parts.pop()
+    near = np.hypot(stem[:, 0], stem[:, 1]) < 0.3
+    sc.parts.append(stem[~(near & (stem[:, 2] > 0.8) & (stem[:, 2] < 2.6))])
+    rng = np.random.default_rng(3)  # the shrub's front: a half ring of r 0.2 m, 1.5 cm rough
+    phi, z = rng.uniform(-np.pi / 2, np.pi / 2, 4000), rng.uniform(0.8, 2.0, 4000)
+    rad = 0.2 + rng.normal(0, 0.015, 4000)
+    sc.parts.append(np.column_stack([0.55 + rad * np.cos(phi), rad * np.sin(phi), z]))
+    xyz = sc.cloud()
+    cfg = Config()
+    hag = fit_ground(xyz, cfg.terrain).height_above(xyz)
+    cands = detect_stems(xyz, hag, cfg.stems)
+    for x, y in [(o["x"], o["y"]) for o in others] + [(0.0, 0.0)]:
+        assert min(np.hypot(c.x - x, c.y - y) for c in cands) < 0.05, (x, y)
+    assert all(np.hypot(c.x - 0.55, c.y) > 0.1 for c in cands)  # the rough arc is not a stem
+
+
 def test_fast_fit_helpers_match_their_references():
     """The speed-ups of the small fits give the numbers of the plain numpy versions."""
     from stemmap.geometry.circle import arc_coverage_deg

@@ -20,7 +20,8 @@ The steps, after the usual TLS trunk-detection recipe (slice, filter, cluster, f
    all candidates) marks the front of a shrub.
 7. ``upper_slices`` — a stem hidden in the slice from every station (a shrub or a neighbour in
    front of it) shows higher up: steps 1–5 are repeated in slices stacked above, away from the
-   stems found already; measure follows such a stem down to breast height.
+   stems found already (step 6 first: a shrub's rough front must not hide the stem behind it);
+   measure follows such a stem down to breast height.
 """
 from __future__ import annotations
 
@@ -558,6 +559,7 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
     top = max([cfg.slice_high_m] + [hi for _, hi in uppers])
     band = np.flatnonzero((hag >= cfg.slice_low_m) & (hag < top))  # every slice's points, cut once
     found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers, within=band)
+    found = reject_rough(found)  # (a shrub's front must not hide the stem behind it from the uppers)
     for k, (lo, hi) in enumerate(uppers, start=1):
         found += slice_stems(xyz, hag, cfg.model_copy(update={"slice_low_m": lo, "slice_high_m": hi}),
                              (seed, k), known=found, workers=workers, within=band)[0]
