@@ -15,6 +15,8 @@ voxels and 10 iterations (29-30 s against 52-58 s for 97-100 s walks) with the s
 """
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 
 from .settings import OdometryConfig
@@ -54,6 +56,7 @@ def kiss_config(cfg: OdometryConfig, voxel: float):
     return kc
 
 
+@cache
 def _kiss_icp_class():
     from kiss_icp.kiss_icp import KissICP
     from kiss_icp.voxelization import voxel_down_sample

@@ -86,6 +86,14 @@ class Slabs:
     n: np.ndarray  # (m,) their inliers
     rmse: np.ndarray  # (m,) their residuals, m
 
+    def within(self, span: tuple[float, float]) -> "Slabs":
+        """The slabs ``span`` m from breast height (their points' slab numbers renumbered)."""
+        keep = (self.offsets >= span[0] - 1e-9) & (self.offsets <= span[1] + 1e-9)
+        renumber = np.full(len(keep) + 1, -1)
+        renumber[np.flatnonzero(keep)] = np.arange(np.count_nonzero(keep))
+        return Slabs(self.uv, renumber[self.sid], self.circles[keep], self.offsets[keep], self.arcs[keep],
+                     self.n[keep], self.rmse[keep])
+
 
 class SectionFit(NamedTuple):
     r: float  # breast-height radius, m
@@ -177,12 +185,10 @@ def fit_common_ovality(uv: np.ndarray, sid: np.ndarray, circles: np.ndarray, ban
     return C, ab
 
 
-def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
-                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG,
-                     span: tuple[float, float] = SECTION_M) -> SectionFit | None:
-    """Step 3: the breast-height radius from the section ``span`` m from breast height; None
-    with fewer than ``MIN_SLABS`` slabs."""
-    sl = section_circles(p, axis, r_bh, taper, hb, band, k, span)
+def section_radius(sl: Slabs, taper: float, band: float, k: float,
+                   min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
+    """Steps 2–3 on the slabs ``sl``: the breast-height radius; None with fewer than
+    ``MIN_SLABS`` slabs."""
     if len(sl.circles) < MIN_SLABS:
         return None
     circles = sl.circles
@@ -196,13 +202,22 @@ def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, h
                       float(np.sqrt(np.mean(sl.rmse ** 2))))
 
 
+def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float, band: float,
+                     k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG,
+                     span: tuple[float, float] = SECTION_M) -> SectionFit | None:
+    """Steps 1–3: the breast-height radius from the section ``span`` m from breast height."""
+    return section_radius(section_circles(p, axis, r_bh, taper, hb, band, k, span), taper, band, k,
+                          min_oval_arc_deg)
+
+
 def dbh_around_breast_height(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float,
                              band: float, k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
     """Step 4: the section around breast height where it was seen all round and is not spoilt,
-    else the section above it
-    (None when the section above gives none: nothing to tell a spoilt section by)."""
-    above = dbh_from_section(p, axis, r_bh, taper, hb, band, k, min_oval_arc_deg, SECTION_M)
-    around = dbh_from_section(p, axis, r_bh, taper, hb, band, k, min_oval_arc_deg, AROUND_M)
+    else the section above it (None when the section above gives none: nothing to tell a
+    spoilt section by). The slabs of both are fitted once."""
+    slabs = section_circles(p, axis, r_bh, taper, hb, band, k, (AROUND_M[0], SECTION_M[1]))
+    above = section_radius(slabs.within(SECTION_M), taper, band, k, min_oval_arc_deg)
+    around = section_radius(slabs.within(AROUND_M), taper, band, k, min_oval_arc_deg)
     if (above is not None and around is not None and around.arc_deg >= AROUND_MIN_ARC_DEG
             and around.r <= (1 + SPOILT) * above.r):
         return around
