@@ -423,8 +423,9 @@ def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: 
                 intensity: np.ndarray | None = None, source: np.ndarray | None = None,
                 rough: bool = False) -> Circle | None:
     """Step 3h: the breast-height circle with the radius from the section around it, or above
-    it where undergrowth spoils the one around it (:mod:`.section`: many slabs, a common ovality where the arcs allow it; weak returns at
-    the silhouettes left out when the cloud has intensities), started from the breast-height
+    it where undergrowth spoils the one around it (:mod:`.section`: many slabs, a common
+    ovality where the arcs allow it; weak returns at the silhouettes left out when the cloud
+    has intensities), started from the breast-height
     radius or, for a ``rough`` breast-height fit, from ``section_start``; None when the taper
     that carries the radii down is unknown or the section gives no DBH."""
     if taper is None:

@@ -89,7 +89,7 @@ class Slabs:
     def within(self, span: tuple[float, float]) -> "Slabs":
         """The slabs ``span`` m from breast height (their points' slab numbers renumbered)."""
         keep = (self.offsets >= span[0] - 1e-9) & (self.offsets <= span[1] + 1e-9)
-        renumber = np.full(len(keep) + 1, -1)
+        renumber = np.full(len(keep) + 1, -1)  # (its last entry serves the points of no slab, sid −1)
         renumber[np.flatnonzero(keep)] = np.arange(np.count_nonzero(keep))
         return Slabs(self.uv, renumber[self.sid], self.circles[keep], self.offsets[keep], self.arcs[keep],
                      self.n[keep], self.rmse[keep])
