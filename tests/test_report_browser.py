@@ -9,45 +9,20 @@ from __future__ import annotations
 
 import base64
 import csv
-import os
 import re
-import shutil
 from pathlib import Path
 
 import pytest
 
-from conftest import ARTIFACTS
+from conftest import artifacts_dir
 from stemmap.config import Config
 from stemmap.pipeline import inventory
 from stemmap.report.html import PLOT_FIGURE_ROWS
 from stemmap.sim import simulate
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 
 
-def _artifacts() -> Path:
-    d = Path(os.environ.get("STEMMAP_ARTIFACTS") or ARTIFACTS)
-    d.mkdir(parents=True, exist_ok=True)
-    return d
 
-
-@pytest.fixture(scope="module")
-def browser():
-    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
-        pytest.skip(f"needs chromium ({CHROMIUM}) and chromedriver ({CHROMEDRIVER}); `make test` installs them")
-    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (the dev extra)")
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1400,1000"):
-        opts.add_argument(a)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)  # explicit path: no Selenium Manager
-    driver.set_page_load_timeout(60)
-    yield driver
-    driver.quit()
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +55,7 @@ def screenshot(driver, name: str) -> Path:
     png = driver.execute_cdp_cmd("Page.captureScreenshot", {
         "format": "png", "captureBeyondViewport": True,
         "clip": {"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1}})
-    out = _artifacts() / name
+    out = artifacts_dir() / name
     out.write_bytes(base64.b64decode(png["data"]))
     return out
 

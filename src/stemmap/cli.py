@@ -203,6 +203,96 @@ def odometry(
 
 
 @app.command()
+def slam2d(
+    log: Optional[Path] = typer.Argument(None, help="the forest machine's log: a ROS 1 .bag, a ROS 2 bag folder or a CSV folder (laser.csv, gnss.csv, imu.csv); leave out with --laser"),
+    out_dir: Path = OutOpt,
+    config: Optional[Path] = ConfigOpt,
+    laser: Optional[str] = typer.Option(None, "--laser", help="a live SICK LMS1xx/LMS5xx instead of a log: sick://HOST[:PORT] (CoLa A over TCP, port 2111 by default)"),
+    gnss: Optional[str] = typer.Option(None, "--gnss", help="with --laser: a live GNSS receiver sending NMEA 0183 over TCP: nmea://HOST[:PORT]"),
+    duration: Optional[float] = typer.Option(None, "--duration", min=0.1, help="with --laser: stop after this long, s (default: until Ctrl-C)"),
+    laser_topic: Optional[str] = typer.Option(None, "--laser-topic", help="the LaserScan topic (default: found by message type)"),
+    gnss_topic: Optional[str] = typer.Option(None, "--gnss-topic", help="the NavSatFix topic (default: found by message type; none = a local map)"),
+    imu_topic: Optional[str] = typer.Option(None, "--imu-topic", help="the Imu topic (default: found by message type; its gyro guides the odometry)"),
+    odometry_method: Optional[str] = typer.Option(None, "--odometry", help="laser odometry: icp (point-to-line ICP; the default), sog (Sum-of-Gaussians correlation) or both (SoG for the basin, then ICP)"),
+    divergence_mrad: Optional[float] = typer.Option(None, "--divergence-mrad", min=0.0, max=50.0, help="the laser beam's full width, which makes trunks look wider, mrad (default 10)"),
+    crs: Optional[str] = typer.Option(None, "--crs", help="output CRS for the GNSS frame, e.g. EPSG:32635 (default: the UTM zone of the fixes)"),
+    batch_gating: Optional[bool] = typer.Option(None, "--batch-gating/--no-batch-gating", help="associate groups of echoes by their mutual distances where statistical gating fails (default on)"),
+    ray_casting: Optional[bool] = typer.Option(None, "--ray-casting/--no-ray-casting", help="remove mapped trees that more beams pass through than hit (default on)"),
+    relaxation: Optional[bool] = typer.Option(None, "--relaxation/--no-relaxation", help="relax the map graph when a loop closes and at the end (default on)"),
+    use_gnss: Optional[bool] = typer.Option(None, "--use-gnss/--no-gnss", help="match the path to the GNSS fixes for UTM coordinates (default on when the log has fixes)"),
+    live: bool = typer.Option(False, "--live", help="serve a live view of the scan, the tree map and the path on localhost while they are computed"),
+    port: int = typer.Option(8766, "--port", min=0, max=65535, help="with --live: local port (the next free one if taken; 0: any)"),
+    force: bool = ForceOpt,
+    quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
+):
+    """Tree-landmark SLAM of a forest machine's 2D laser (+ DGPS, IMU): trajectory.csv, trees.csv (local and UTM), trees.gpkg, report.html."""
+    def body():
+        from .slam2d.pipeline import run
+        cfg = _config(config)
+        s2 = cfg.slam2d
+        for name, value in (("odometry", odometry_method), ("divergence_mrad", divergence_mrad),
+                            ("batch_gating", batch_gating), ("ray_casting", ray_casting),
+                            ("relaxation", relaxation), ("gnss", use_gnss)):
+            if value is not None:
+                if name == "odometry" and value not in ("icp", "sog", "both"):
+                    raise StemmapError(f"--odometry {value!r}: choose icp, sog or both")
+                setattr(s2, name, value)
+        if crs is not None:
+            from .slam2d.gnss import parse_crs
+            parse_crs(crs)
+        if (log is None) == (laser is None):
+            raise StemmapError("give either a LOG (bag, ROS 2 folder or CSV folder) or --laser sick://HOST for live sensors")
+        if laser is not None:
+            from .io.live import open_live
+            source = open_live(laser, gnss, duration=duration)
+        else:
+            if gnss is not None or duration is not None:
+                raise StemmapError("--gnss and --duration go with --laser (live sensors); a log brings its own GNSS")
+            from .io.log2d import open_log2d
+            source = open_log2d(log, laser_topic, gnss_topic, imu_topic)
+        view = None
+        try:
+            if live:
+                from .slam2d.live import LiveView
+                view = LiveView(port=port).start()
+                out.print(f"live view: {view.url}", highlight=False)
+            res = run(source, out_dir, cfg, force=force, quiet=quiet, crs=crs, live_view=view)
+        finally:
+            if view is not None:
+                view.close()
+            if hasattr(source, "close"):
+                source.close()
+        d, m = res["drive"], res["map"]
+        g = res["gnss"]
+        out.print(f"{d['scans']} scans, {d['distance_m']:.0f} m driven, {res['n_trees']} trees "
+                  f"({m['removed_by_ray_casting']} removed by ray casting, {m['loop_closures']} loop closures); "
+                  + (f"UTM {g['crs']}" if g else "local frame") + f"; {d['real_time_factor']}× real time", highlight=False)
+        _written([Path(p) for p in res["written"]], out_dir)
+    _run(body, log_json)
+
+
+@app.command()
+def emulate(
+    log: Path = typer.Argument(..., help="a forest machine's log (ROS 1 .bag, ROS 2 bag folder or CSV folder) to replay"),
+    laser_port: int = typer.Option(2111, "--laser-port", min=1, max=65535, help="TCP port of the emulated SICK laser (CoLa A)"),
+    gnss_port: int = typer.Option(10110, "--gnss-port", min=1, max=65535, help="TCP port of the emulated NMEA 0183 receiver"),
+    no_gnss: bool = typer.Option(False, "--no-gnss", help="replay the laser only"),
+    speed: float = typer.Option(1.0, "--speed", min=0.1, max=20.0, help="replay speed, × real time"),
+    host: str = typer.Option("127.0.0.1", "--host", help="address to listen on (127.0.0.1: this machine only)"),
+    log_json: Optional[Path] = LogOpt,
+):
+    """Replay a log as live sensors: a SICK LMS (CoLa A over TCP) and an NMEA GNSS receiver, for `stemmap slam2d --laser … --gnss …` (Ctrl-C stops)."""
+    def body():
+        from .sim.emulators import serve_log
+        out.print(f"serving {log} as sick://{host}:{laser_port}" + ("" if no_gnss else f" and nmea://{host}:{gnss_port}")
+                  + f" at {speed:g}× real time (Ctrl-C stops)", highlight=False)
+        sent = serve_log(log, laser_port=laser_port, gnss_port=None if no_gnss else gnss_port, speed=speed, host=host)
+        out.print(f"done: {sent}", highlight=False)
+    _run(body, log_json)
+
+
+@app.command()
 def evaluate(
     trees: Path = typer.Argument(..., help="trees.csv written by stemmap"),
     reference: Path = typer.Option(..., "--reference", help="field tally or truth CSV (id, x, y, dbh_cm[, height_m, crown_base_m])"),
@@ -233,22 +323,22 @@ def evaluate(
 
 @app.command()
 def simulate(
-    scenario: str = typer.Argument(..., help="tls-slope, tls-flat (stations of a levelled scanner) or mls-loop (a handheld VLP-16 + IMU walked around a plot: ROS 2 bag, ROS 1 bag, map.laz)"),
+    scenario: str = typer.Argument(..., help="tls-slope, tls-flat (stations of a levelled scanner), mls-loop (a handheld VLP-16 + IMU walked around a plot: ROS 2 bag, ROS 1 bag, map.laz) or atv-2d (a forest machine with a 2D laser, DGPS and IMU driving a strip-road loop twice through a 1 ha stand: ROS 1 bag, ROS 2 bag, CSV folder)"),
     out_dir: Path = OutOpt,
     seed: int = typer.Option(0, "--seed", help="random seed: the same seed gives the same scans"),
     plot: Optional[int] = typer.Option(None, "--plot", help="field plot (1–8 of the shared tally) that drives the stand (default: chosen by the seed)"),
     stations: int = typer.Option(5, "--stations", min=1, max=20, help="number of scanner stations"),
     spacing: float = typer.Option(5.0, "--spacing", min=0.5, max=50.0, help="distance between stations along the baseline, m"),
-    slope: Optional[float] = typer.Option(None, "--slope", min=0.0, max=60.0, help="ground slope, degrees (default: 30 for tls-slope, 2 for tls-flat)"),
+    slope: Optional[float] = typer.Option(None, "--slope", min=0.0, max=60.0, help="ground slope, degrees (default: 30 for tls-slope, 2 for tls-flat, random 5–10 for mls-loop, random 2–5 for atv-2d (at most 20))"),
     step: Optional[float] = typer.Option(None, "--step", min=0.05, max=5.0, help="angular step of the scanner, degrees (0.05–5; 0.25–0.6 realistic, default 0.25; larger is faster and sparser)"),
-    duration: Optional[float] = typer.Option(None, "--duration", min=1.0, max=3600.0, help="mls-loop: length of the walk, s (default: the whole loop, about 90 s)"),
+    duration: Optional[float] = typer.Option(None, "--duration", min=1.0, max=3600.0, help="mls-loop: length of the walk, s (default: the whole loop, about 90 s); atv-2d: length of the drive, s (default: the whole double loop, about 5 minutes)"),
     azimuth_step: Optional[float] = typer.Option(None, "--azimuth-step", min=0.1, max=5.0, help="mls-loop: VLP-16 azimuth step, degrees (0.2 = the real sensor at 10 Hz; larger is faster and sparser)"),
     pcap: bool = typer.Option(False, "--pcap", help="mls-loop: also write log.pcap, the same sweeps as the VLP-16's own packets (a Velodyne capture for `stemmap odometry`; about 1 MB per second of log)"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
 ):
-    """Simulate realistic scans of a stand with known truth (station files + truth_*.csv)."""
+    """Simulate realistic scans of a stand with known truth (station files or sensor logs + truth_*.csv)."""
     def body():
         from .sim import SCENARIOS, simulate as run
         if scenario not in SCENARIOS:
@@ -257,6 +347,10 @@ def simulate(
             opts = {k: v for k, v in (("duration_s", duration), ("azimuth_step_deg", azimuth_step)) if v is not None}
             if pcap:
                 opts["pcap"] = True
+        elif scenario == "atv-2d":
+            if pcap or azimuth_step is not None:
+                raise StemmapError("--pcap and --azimuth-step are options of the mls-loop scenario, not of atv-2d")
+            opts = {} if duration is None else {"duration_s": duration}
         elif pcap:
             raise StemmapError("--pcap is an option of the mls-loop scenario (a Velodyne capture of the handheld log)")
         else:

@@ -109,6 +109,34 @@ class OdometryConfig(_Section):
     loop_max_drift: float = Field(0.05, gt=0, description="loop closure: a match is rejected when it departs from the odometry by more than this fraction of the distance walked between the submaps (+ a submap length)")
 
 
+class Slam2DConfig(_Section):
+    """The forest machine's 2D-laser tree-landmark SLAM (slam2d/*)."""
+    odometry: Literal["icp", "sog", "both"] = Field("icp", description="laser odometry by scan correlation: 'icp' (point-to-line ICP: the least drift on the simulated drives, and the fastest), 'sog' (Sum-of-Gaussians correlation) or 'both' (SoG for the basin, ICP to refine)")
+    min_range_m: float = Field(0.5, ge=0, description="returns nearer than this are dropped (the machine itself), m")
+    max_range_m: float = Field(40.0, gt=0, description="returns farther than this are dropped (and the scan's own range_max when smaller), m")
+    divergence_mrad: float = Field(10.0, ge=0, description="the laser beam's full width, which makes trunks look wider (SICK LMS1xx ≈ 15, LMS5xx ≈ 5–10), mrad")
+    noise_m: float = Field(0.01, gt=0, description="range noise σ of the laser, m")
+    jump_m: float = Field(0.15, gt=0, description="a range step beyond this (plus the beam spacing's share) separates two objects, m")
+    min_dbh_cm: float = Field(5.0, ge=0, description="smallest trunk diameter taken as a tree, cm")
+    max_dbh_cm: float = Field(120.0, gt=0, description="largest trunk diameter taken as a tree, cm")
+    map_range_m: float = Field(25.0, gt=0, description="new trees are mapped from echoes nearer than this (far echoes are few beams wide), m")
+    level_with_imu: bool = Field(True, description="project each scan onto the horizontal with the roll and pitch from the IMU (gyro + accelerometer), when the log has one; off: the scan plane is taken as level")
+    diameter_range_m: float = Field(15.0, gt=0, description="a tree's diameter comes from its echoes nearer than this (all of them for a tree never seen that close): far trunks are a few beams wide, m")
+    confirm_sightings: int = Field(3, ge=1, description="a tree is confirmed after echoes in this many scans, count")
+    keyframe_m: float = Field(0.5, gt=0, description="a keyframe of the map graph every this far driven, m")
+    keyframe_deg: float = Field(10.0, gt=0, description="… or turned, degrees")
+    batch_gating: bool = Field(True, description="where statistical gating fails, associate groups of echoes by their mutual distances (joint compatibility)")
+    ray_casting: bool = Field(True, description="remove mapped trees that more beams pass through than hit")
+    max_miss_fraction: float = Field(0.0, ge=0, le=0.5, description="ray casting: a tree is removed when more than this share of the beams through it pass through (0 = auto: four times the laser's own dropout rate, measured on the scans, and at least 0.1; 0.5 = only when more pass through than hit), 0..0.5")
+    min_misses: int = Field(4, ge=1, description="ray casting: a tree is removed only after at least this many beams passed through it, count")
+    thicket_radius_m: float = Field(1.0, gt=0, description="a mapped tree with many other tree candidates this close, and seen in few scans, is a shrub's twig, m")
+    thicket_candidates: int = Field(3, ge=0, description="… this many other candidates (0 = keep every confirmed tree), count")
+    relaxation: bool = Field(True, description="relax the map graph (all keyframe poses and trees, least squares) when a loop closes and at the end")
+    loop_age_s: float = Field(30.0, gt=0, description="a loop closes when trees last seen longer ago than this are seen again, s")
+    gnss: bool = Field(True, description="match the path to the GNSS fixes for absolute (UTM) coordinates")
+    gnss_lever_arm_m: tuple[float, float] = Field((0.0, 0.0), description="the GNSS antenna in the laser's frame (x ahead, y left), m")
+
+
 class Config(_Section):
     terrain: TerrainConfig = TerrainConfig()
     stems: StemsConfig = StemsConfig()
@@ -116,6 +144,7 @@ class Config(_Section):
     registration: RegisterConfig = RegisterConfig()
     output: OutputConfig = OutputConfig()
     odometry: OdometryConfig = OdometryConfig()
+    slam2d: Slam2DConfig = Slam2DConfig()
     seed: int = Field(0, description="random seed for RANSAC and ICP restarts")
     workers: int = Field(0, ge=0, description="processes for stem detection and measurement (0: one per CPU core, 1: this process only)")
 

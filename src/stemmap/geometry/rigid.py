@@ -55,3 +55,35 @@ def apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Apply a homogeneous transform to (N, d) points."""
     d = pts.shape[1]
     return pts @ T[:d, :d].T + T[:d, d]
+
+
+# ---------------------------------------------------------------- SE(2) poses as (x, y, θ)
+def wrap(a):
+    """Angle(s) to (−π, π]."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def compose(a, b) -> np.ndarray:
+    """SE(2) poses (x, y, θ): a ⊕ b, the pose b (given in a's frame) in a's parent frame."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2])])
+
+
+def between(a, b) -> np.ndarray:
+    """SE(2): a⁻¹ ⊕ b, the pose b in a's frame."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2])])
+
+
+def to_world(pose, xy: np.ndarray) -> np.ndarray:
+    """Points (n, 2) in the frame of the SE(2) ``pose`` → its parent frame: R(θ)·p + (x, y)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.column_stack([pose[0] + c * xy[:, 0] - s * xy[:, 1], pose[1] + s * xy[:, 0] + c * xy[:, 1]])
+
+
+def to_local(pose, xy: np.ndarray) -> np.ndarray:
+    """Parent-frame points (n, 2) → the frame of the SE(2) ``pose``."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = xy - np.asarray(pose[:2])
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])

@@ -119,6 +119,30 @@ def _pick(reader, path: Path, msgtype: str, topic: str | None, required: bool):
     return [c for c in conns if c.topic == best]
 
 
+def time_msg(ts, t: float):
+    """A builtin_interfaces/Time of ``t`` seconds (typestore ``ts``), nanoseconds rounded."""
+    sec = int(np.floor(t))
+    nsec = int(round((t - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        sec, nsec = sec + 1, nsec - 1_000_000_000
+    return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+
+
+def open_writer(path: Path, ros2: bool):
+    """A rosbags writer for a ROS 2 bag folder (sqlite3, CDR) or a ROS 1 bag, opened, with its
+    typestore and serializer: (writer, typestore, serialize)."""
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    if ros2:
+        from rosbags.rosbag2 import Writer
+        writer, serialize = Writer(path, version=8), ts.serialize_cdr
+    else:
+        from rosbags.rosbag1 import Writer
+        writer, serialize = Writer(path), ts.serialize_ros1
+    writer.open()
+    return writer, ts, serialize
+
+
 def _topic_list(reader) -> str:
     items = sorted({(c.topic, c.msgtype) for c in reader.connections})
     return ", ".join(f"{t} [{m}]" for t, m in items) or "none"

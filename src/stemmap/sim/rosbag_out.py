@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io.rosbag import open_writer, time_msg
+
 #: the velodyne driver's PointXYZIRT record (bytes 12–15, 22–23, 28–31 padding)
 POINT_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
@@ -34,30 +36,12 @@ def pack_points(xyz: np.ndarray, intensity: np.ndarray, ring: np.ndarray, time: 
     return rec.view(np.uint8).reshape(-1)
 
 
-def _stamp(ts, t: float):
-    sec = int(np.floor(t))
-    nsec = int(round((t - sec) * 1e9))
-    if nsec >= 1_000_000_000:
-        sec, nsec = sec + 1, nsec - 1_000_000_000
-    return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
-
-
 class _Bag:
     """One bag (ROS 1 or ROS 2) with the two connections and a message factory."""
 
     def __init__(self, path: Path, ros2: bool, cloud_topic: str, imu_topic: str):
-        from rosbags.typesys import Stores, get_typestore
         self.ros2 = ros2
-        self.ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
-        if ros2:
-            from rosbags.rosbag2 import Writer
-            self.writer = Writer(path, version=8)
-            self.serialize = self.ts.serialize_cdr
-        else:
-            from rosbags.rosbag1 import Writer
-            self.writer = Writer(path)
-            self.serialize = self.ts.serialize_ros1
-        self.writer.open()
+        self.writer, self.ts, self.serialize = open_writer(path, ros2)
         self.c_cloud = self.writer.add_connection(cloud_topic, POINTCLOUD2, typestore=self.ts)
         self.c_imu = self.writer.add_connection(imu_topic, IMU, typestore=self.ts)
         PF = self.ts.types["sensor_msgs/msg/PointField"]
@@ -69,9 +53,9 @@ class _Bag:
     def header(self, stamp: float, frame: str, kind: str):
         H = self.ts.types["std_msgs/msg/Header"]
         if self.ros2:
-            h = H(stamp=_stamp(self.ts, stamp), frame_id=frame)
+            h = H(stamp=time_msg(self.ts, stamp), frame_id=frame)
         else:
-            h = H(seq=self.seq[kind], stamp=_stamp(self.ts, stamp), frame_id=frame)
+            h = H(seq=self.seq[kind], stamp=time_msg(self.ts, stamp), frame_id=frame)
         self.seq[kind] += 1
         return h
 

@@ -33,7 +33,8 @@ from .terrain import make_terrain
 from .tls import Scan, TLSSensor, rot_z, scan
 
 SCENARIOS = {"tls-slope": 30.0, "tls-flat": 2.0,
-             "mls-loop": None}  # handheld VLP-16 + IMU (sim/mls.py: its own options; slope 5–10°)
+             "mls-loop": None,  # handheld VLP-16 + IMU (sim/mls.py: its own options; slope 5–10°)
+             "atv-2d": None}    # forest machine: 2D laser + DGPS + IMU, a strip-road loop driven twice (sim/atv.py)
 
 
 @dataclass

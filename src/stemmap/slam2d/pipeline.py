@@ -1,0 +1,528 @@
+"""The forest machine's tree-landmark SLAM (issue 5): one scan at a time, as it arrives.
+
+Per scan (:meth:`TreeSlam.scan`):
+
+1. laser odometry (scan correlation, :mod:`.scanmatch`) predicts the pose from the last one;
+2. the scan's trunk echoes (:mod:`.echoes`);
+3. association with the tree map (:mod:`.associate`): statistical gating, batch gating on
+   groups where it fails;
+4. the pose from the matched echoes, with the odometry's prediction as a prior;
+5. the map updated: known trees refined (diameters weighted by the echoes' variance), new
+   trees added tentatively, confirmed after ``confirm_sightings`` scans;
+6. false trees removed by ray casting (:mod:`.negative`);
+7. a keyframe of the map graph every ``keyframe_m``; when trees not seen for ``loop_age_s`` are
+   seen again, the loop is closed by relaxing the map graph (:mod:`.relax`).
+
+GNSS fixes go to :class:`.gnss.GnssFusion`; at the end the whole relaxed path is matched to the
+fixes for UTM coordinates (:func:`.gnss.align_path`). Nothing here reads a file: the CLI's
+pipeline (:func:`run`) feeds events from a log or live sensors.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import Slam2DConfig
+from ..io.log2d import Fix, Scan
+from .associate import Association, batch_gating, solve_pose, statistical_gating
+from .echoes import EchoConfig, compact_beams, find_echoes, segments
+from .graph import CONFIRMED, REMOVED, TENTATIVE, Keyframes, TreeMap, between, compose, to_local, to_world, wrap
+from .negative import cast_through
+from .relax import relax
+from .scanmatch import ScanOdometry
+from .tilt import TiltFilter, level, unlevel
+
+FAILED_ODOMETRY_SD = (0.5, 0.1)  # a keyframe step whose scan matching failed: σ xy (m), θ (rad)
+
+
+@dataclass
+class Counters:
+    scans: int = 0
+    empty_scans: int = 0
+    backwards: int = 0
+    invalid_ranges: int = 0
+    odometry_failures: int = 0
+    echoes: int = 0
+    statistical: int = 0
+    batch: int = 0
+    unmatched_scans: int = 0
+    removed: int = 0
+    loop_closures: int = 0
+    fixes: int = 0
+    imu: int = 0
+    relax_s: float = 0.0
+    warnings: list = field(default_factory=list)
+
+
+class TreeSlam:
+    """The SLAM state: the tree map, the keyframes, the current pose and the path."""
+
+    def __init__(self, cfg: Slam2DConfig | None = None):
+        self.cfg = cfg = cfg or Slam2DConfig()
+        self.echo_cfg = EchoConfig(min_range_m=cfg.min_range_m, max_range_m=cfg.max_range_m, jump_m=cfg.jump_m,
+                                   divergence_rad=cfg.divergence_mrad * 1e-3, noise_m=cfg.noise_m,
+                                   min_dbh_cm=cfg.min_dbh_cm, max_dbh_cm=cfg.max_dbh_cm)
+        self.odometry = ScanOdometry(method=cfg.odometry, max_range_m=cfg.max_range_m, min_range_m=cfg.min_range_m)
+        self.trees = TreeMap()
+        self.kfs = Keyframes()
+        self.pose = np.zeros(3)
+        self.var_xy, self.var_th = 0.0, 0.0
+        self.count = Counters()
+        self.path_t: list[float] = []
+        self.path_online: list[np.ndarray] = []
+        self.path_kf: list[int] = []           # the keyframe each scan's pose hangs from …
+        self.path_rel: list[np.ndarray] = []   # … and its pose in that keyframe's frame
+        self.last_t = -np.inf
+        self._odom_prev = None
+        self._odom_at_kf = None
+        self._kf_failed = False
+        self._last_relax_t = -np.inf
+        self._old_seen: dict[int, float] = {}
+        self._gyro: list[tuple[float, float]] = []
+        self.tilt = TiltFilter()
+        self.roll = self.pitch = 0.0
+        self.fixes: list[Fix] = []
+        self.last_scan_xy = np.zeros((0, 2))
+        self._pending = None
+        self._drop = [0, 0]  # (dropouts, beams that could have been one)
+        self.spacing = 0.0
+        self._v = self._dv = 0.0
+
+    # ------------------------------------------------------------------ inputs
+    def imu(self, t: float, gyro, acc) -> None:
+        self.count.imu += 1
+        self.tilt.add(float(t), gyro, acc)
+        if np.isfinite(gyro[2]):
+            self._gyro.append((float(t), float(gyro[2])))
+
+    def fix(self, fix: Fix) -> None:
+        self.count.fixes += 1
+        self.fixes.append(fix)
+
+    def _yaw_rate(self, t0: float, t1: float) -> float | None:
+        g = self._gyro
+        if not g:
+            return None
+        vals = [w for t, w in g if t0 < t <= t1]
+        if len(g) > 64:
+            del g[:len(g) - 64]
+        return float(np.mean(vals)) if vals else None
+
+    # ------------------------------------------------------------------ one scan
+    def scan(self, scan: Scan) -> bool:
+        """Steps 1–7 for one scan; False when the scan was skipped (time going backwards)."""
+        c, cfg = self.count, self.cfg
+        t = float(scan.t)
+        if not np.isfinite(t) or t <= self.last_t:
+            c.backwards += 1
+            if c.backwards <= 3:
+                c.warnings.append(f"scan at t={t:.3f} s is not after the previous one ({self.last_t:.3f} s): skipped")
+            return False
+        ranges = np.asarray(scan.ranges, float)
+        bad = ~np.isfinite(ranges) & ~np.isinf(ranges)
+        c.invalid_ranges += int(bad.sum())
+        c.scans += 1
+        self.spacing = abs(float(scan.angle_increment))
+        rate = self._yaw_rate(self.last_t, t)
+        self.last_t = t
+        if self.cfg.level_with_imu:
+            self.roll, self.pitch = self.tilt.roll, self.tilt.pitch
+        # 1. the odometry's prediction, from the compact objects of the scan (trunks; not the
+        #    ground where the tilted plane meets it, nor a thicket's front)
+        rr = np.where(np.isnan(ranges), np.inf, ranges)
+        valid = np.isfinite(rr) & (rr >= cfg.min_range_m) & (rr <= min(cfg.max_range_m, scan.range_max or np.inf))
+        segs = segments(rr, scan.angle_min + scan.angle_increment * np.arange(len(rr)), self.echo_cfg)
+        compact = valid & compact_beams(rr, scan.angle_min, scan.angle_increment, self.echo_cfg, segs=segs)
+        a = scan.angle_min + scan.angle_increment * np.flatnonzero(compact)
+        pts = rr[compact]
+        pts = level(np.column_stack([pts * np.cos(a), pts * np.sin(a)]), self.roll, self.pitch)[0]
+        odom = self.odometry.step(scan, rate, points=pts)
+        m = self.odometry.last_match
+        ok = m is not None and m.ok
+        delta = np.zeros(3) if self._odom_prev is None else between(self._odom_prev, odom)
+        self._odom_prev = odom
+        if self._odom_at_kf is None:
+            self._odom_at_kf = odom
+        if not ok and c.scans > 1:
+            c.odometry_failures += 1
+            self._kf_failed = True
+        step = np.hypot(*delta[:2])
+        self.var_xy += (0.01 + 0.02 * step) ** 2 if ok else FAILED_ODOMETRY_SD[0] ** 2
+        self.var_th += (0.002 + 0.02 * abs(delta[2])) ** 2 if ok else FAILED_ODOMETRY_SD[1] ** 2
+        pred = compose(self.pose, delta)
+        # 2. trunk echoes
+        if not valid.any():
+            c.empty_scans += 1
+            echoes = []
+        else:
+            echoes = find_echoes(rr, scan.angle_min, scan.angle_increment, self.echo_cfg, segs=segs)
+        c.echoes += len(echoes)
+        pose = pred
+        if len(echoes):
+            pose = self._localise(echoes, pred, t)
+        else:
+            c.unmatched_scans += 1
+        self._speed(t, pose)
+        self.pose = pose
+        # 6. ray casting
+        self._count_dropouts(rr)
+        if cfg.ray_casting and self.trees.n:
+            self._ray_cast(ranges, scan, pose)
+        # 7. keyframes, loops
+        self._keyframe(t, odom)
+        self.path_t.append(t)
+        self.path_online.append(pose.copy())
+        self.path_kf.append(len(self.kfs) - 1)
+        self.path_rel.append(between(self.kfs.poses[-1], pose))
+        pts = rr[valid]
+        a = scan.angle_min + scan.angle_increment * np.flatnonzero(valid)
+        self.last_scan_xy = to_world(pose, level(np.column_stack([pts * np.cos(a), pts * np.sin(a)]), self.roll, self.pitch)[0])
+        return True
+
+    def _localise(self, echoes, pred: np.ndarray, t: float) -> np.ndarray:
+        """Steps 3–5."""
+        c, cfg, T = self.count, self.cfg, self.trees
+        el = level(np.column_stack([echoes.x, echoes.y]), self.roll, self.pitch)[0]
+        ed = echoes.diameter_m
+        er = np.hypot(el[:, 0], el[:, 1])
+        esd = echoes.sd_diameter_m
+        e_var = (0.02 + 0.003 * er) ** 2 + (0.5 * esd) ** 2
+        ew = to_world(pred, el)
+        cand = T.active()
+        if len(cand):
+            near = np.hypot(*(T.xy[cand] - pred[:2]).T) < cfg.max_range_m + 3
+            cand = cand[near]
+        assoc = Association(np.zeros(0, int), np.zeros(0, int), "none")
+        if len(cand):
+            t_var = 1 / T.w_xy[cand]
+            assoc = statistical_gating(ew, e_var, T.xy[cand], t_var, self.var_xy, self.var_th, er)
+            if cfg.batch_gating and self._statistical_failed(assoc, ew, cand):
+                gate = float(np.clip(3 * np.sqrt(self.var_xy + 400 * self.var_th) + 0.3, 0.6, 5.0))
+                batch = batch_gating(el, ew, ed, e_var, T.xy[cand], T.d_m[cand], t_var, gate)
+                if len(batch.echo) > len(assoc.echo):
+                    assoc = batch
+            assoc.tree = cand[assoc.tree]
+        pose = pred
+        if len(assoc.echo):
+            if assoc.method == "batch":
+                c.batch += 1
+            else:
+                c.statistical += 1
+            var = e_var[assoc.echo] + 1 / T.w_xy[assoc.tree]
+            pose, cov = solve_pose(el[assoc.echo], T.xy[assoc.tree], var, pred,
+                                   np.sqrt(max(self.var_xy, 1e-6)), np.sqrt(max(self.var_th, 1e-8)))
+            self.var_xy = float(max(cov[0, 0], cov[1, 1]))
+            self.var_th = float(cov[2, 2])
+            self._note_old(assoc.tree, t)
+        else:
+            c.unmatched_scans += 1
+        ew = to_world(pose, el)
+        # 5. the map: known trees refined, new ones added
+        w_d = 1 / (esd ** 2 + 0.005 ** 2)
+        if len(assoc.echo):
+            i = assoc.echo
+            T.update(assoc.tree, ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i])
+        new = np.ones(len(echoes), bool)
+        new[assoc.echo] = False
+        new &= er < cfg.map_range_m
+        kf_new = []
+        if new.any():
+            act = T.active()
+            for i in np.flatnonzero(new):
+                if len(act):
+                    gap = np.hypot(*(T.xy[act] - ew[i]).T) - 0.5 * (T.d_m[act] + ed[i])
+                    if gap.min() < 0.3:
+                        continue  # beside a mapped tree: the same tree or its shrub, not a new one
+                kf_new.append((T.add(ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i]), i))
+        seen = T.n_seen[:T.n]
+        T.status[:T.n][(T.status[:T.n] == TENTATIVE) & (seen >= cfg.confirm_sightings)] = CONFIRMED
+        self._pending = (assoc, kf_new, el, e_var)
+        return pose
+
+    def _statistical_failed(self, assoc: Association, ew: np.ndarray, cand: np.ndarray) -> bool:
+        """Statistical gating fails when an echo is ambiguous or echoes near known trees stay unmatched."""
+        if assoc.ambiguous:
+            return True
+        T = self.trees
+        d = np.hypot(*(ew[:, None, :] - T.xy[cand][None, :, :]).transpose(2, 0, 1))
+        expected = int((d.min(1) < 2.0).sum())
+        return len(assoc.echo) < min(expected, 3) or len(assoc.echo) < expected - 1
+
+    def _note_old(self, trees: np.ndarray, t: float) -> None:
+        """A loop closes when trees not seen for ``loop_age_s`` are seen again."""
+        old = trees[t - self.trees.t_last[trees] > self.cfg.loop_age_s]
+        for j in old:
+            self._old_seen[int(j)] = t
+        self._old_seen = {j: s for j, s in self._old_seen.items() if t - s < 3.0}
+
+    def _speed(self, t: float, pose: np.ndarray) -> None:
+        """The forward speed and its rate (smoothed over ~0.5 s) for the tilt filter."""
+        if self.path_t:
+            dt = t - self.path_t[-1]
+            if 0 < dt < 1.0:
+                v = float(between(self.path_online[-1], pose)[0] / dt)
+                a = min(1.0, dt / 0.5)
+                v_new = self._v + a * (v - self._v)
+                self._dv += a * ((v_new - self._v) / dt - self._dv)
+                self._v = v_new
+                self.tilt.motion(self._v, self._dv)
+
+    def _count_dropouts(self, r: np.ndarray) -> None:
+        """Beams with no return between two neighbours that see the same surface: the laser's
+        own dropouts, which a real trunk shows too (ray casting allows for them)."""
+        a, b = r[:-2], r[2:]
+        with np.errstate(invalid="ignore"):
+            same = np.isfinite(a) & np.isfinite(b) & (np.abs(a - b) < 0.1)
+        self._drop[0] += int((same & ~np.isfinite(r[1:-1])).sum())
+        self._drop[1] += int(same.sum())
+
+    def dropout_rate(self) -> float:
+        return self._drop[0] / self._drop[1] if self._drop[1] > 1000 else 0.02
+
+    def _ray_cast(self, ranges: np.ndarray, scan: Scan, pose: np.ndarray) -> None:
+        T, cfg = self.trees, self.cfg
+        act = T.active()
+        loc = unlevel(to_local(pose, T.xy[act]), self.roll, self.pitch)
+        rho = np.hypot(*loc.T)
+        view = rho < cfg.max_range_m
+        act, loc = act[view], loc[view]
+        if not len(act):
+            return
+        sd = np.sqrt(1 / T.w_xy[act] + self.var_xy + rho[view] ** 2 * self.var_th)
+        core = np.maximum(0.5 * T.d_m[act] - sd, 0.0)
+        tol = 3 * cfg.noise_m + 2 * sd
+        hits, miss = cast_through(loc, core, ranges, scan.angle_min, scan.angle_increment, tol,
+                                  min(cfg.max_range_m, scan.range_max or np.inf))
+        T.hits[act] += hits
+        T.misses[act] += miss
+        T.hit_scans[act] += hits > 0
+        frac = cfg.max_miss_fraction or float(np.clip(4 * self.dropout_rate(), 0.1, 0.5))
+        gone = act[(T.misses[act] >= cfg.min_misses) & (T.misses[act] > frac * (T.hits[act] + T.misses[act]))]
+        if len(gone):
+            T.status[gone] = REMOVED
+            self.count.removed += len(gone)
+
+    def _keyframe(self, t: float, odom: np.ndarray) -> None:
+        cfg, K = self.cfg, self.kfs
+        pend = getattr(self, "_pending", None)
+        self._pending = None
+        if len(K):
+            step = between(self._odom_at_kf, odom)
+            far = np.hypot(*step[:2]) >= cfg.keyframe_m or abs(step[2]) >= np.radians(cfg.keyframe_deg)
+            if not far:
+                return
+            d = np.hypot(*step[:2])
+            sd = FAILED_ODOMETRY_SD if self._kf_failed else (0.01 + 0.02 * d, 0.002 + 0.02 * abs(step[2]))
+            k = K.add(t, self.pose, step, sd)
+        else:
+            k = K.add(t, self.pose, None)
+        self._odom_at_kf = odom
+        self._kf_failed = False
+        if pend is not None:
+            assoc, new, el, e_var = pend
+            idx = list(assoc.echo) + [i for _, i in new]
+            trees = list(assoc.tree) + [j for j, _ in new]
+            if idx:
+                K.observe(k, np.array(trees), el[idx], np.sqrt(e_var[idx]))
+        # a loop closed: relax the map graph
+        if (self.cfg.relaxation and len(self._old_seen) >= 3 and t - self._last_relax_t > 2 * self.cfg.loop_age_s):
+            self.close_loop(t)
+
+    def close_loop(self, t: float) -> dict:
+        """Relax the map graph and carry the current pose along with its keyframe."""
+        t0 = time.perf_counter()
+        before = self.kfs.poses[-1].copy()
+        info = relax(self.kfs, self.trees, iterations=4)
+        self.pose = compose(self.kfs.poses[-1], between(before, self.pose))
+        self._last_relax_t = t
+        self._old_seen.clear()
+        self.count.loop_closures += 1
+        self.count.relax_s += time.perf_counter() - t0
+        return info
+
+    # ------------------------------------------------------------------ results
+    def finish(self) -> None:
+        """The final relaxation over the whole drive."""
+        if self.cfg.relaxation and len(self.kfs) > 1:
+            t0 = time.perf_counter()
+            relax(self.kfs, self.trees)
+            self.count.relax_s += time.perf_counter() - t0
+
+    def path(self) -> tuple[np.ndarray, np.ndarray]:
+        """Times and poses of every scan, hung from the (relaxed) keyframes."""
+        if not self.path_t:
+            return np.zeros(0), np.zeros((0, 3))
+        kp = np.array(self.kfs.poses)
+        rel = np.array(self.path_rel)
+        base = kp[np.array(self.path_kf)]
+        c, s = np.cos(base[:, 2]), np.sin(base[:, 2])
+        P = np.column_stack([base[:, 0] + c * rel[:, 0] - s * rel[:, 1], base[:, 1] + s * rel[:, 0] + c * rel[:, 1],
+                             wrap(base[:, 2] + rel[:, 2])])
+        return np.array(self.path_t), P
+
+    def mapped(self) -> np.ndarray:
+        """Indices of the trees of the map: confirmed, not removed, and not a thicket's twig —
+        a candidate with ``thicket_candidates`` or more others (any status: most come and go)
+        within ``thicket_radius_m`` and seen in fewer than a quarter of the scans a typical
+        mapped tree is seen in. A shrub's stems and twigs look like thin trunks one at a time;
+        a trunk beside a shrub is seen steadily, and kept."""
+        T, cfg = self.trees, self.cfg
+        n = T.n
+        ok = T.status[:n] == CONFIRMED
+        if cfg.thicket_candidates and ok.sum() > 10:
+            from scipy.spatial import cKDTree
+            kd = cKDTree(T.xy[:n])
+            crowd = np.array([len(c) - 1 for c in kd.query_ball_point(T.xy[:n], cfg.thicket_radius_m)])
+            weak = T.n_seen[:n] < 0.25 * np.median(T.n_seen[:n][ok])
+            ok &= ~((crowd >= cfg.thicket_candidates) & weak)
+        return np.flatnonzero(ok)
+
+
+# ---------------------------------------------------------------------- the command's pipeline
+LIVE_TREES_EVERY_S = 0.25  # the live view's tree list is rebuilt at most this often (scan time), s
+
+
+def _live_trees(slam: TreeSlam) -> list:
+    T = slam.trees
+    names = {TENTATIVE: "tentative", CONFIRMED: "confirmed", REMOVED: "removed"}
+    return [(int(i) + 1, float(T.xy[i, 0]), float(T.xy[i, 1]), float(100 * T.d_m[i]), names[int(T.status[i])])
+            for i in range(T.n)]
+
+
+def run(source, out_dir, cfg=None, *, force: bool = False, quiet: bool = False, crs: str | None = None,
+        live_view=None, steps=None) -> dict:
+    """``stemmap slam2d``: the events of a log (``io.log2d.open_log2d``) or of live sensors
+    (``io.live.open_live``) through :class:`TreeSlam`, then GNSS fusion and the outputs.
+    A log that breaks off, a Ctrl-C or a sensor that stays away ends the run early with
+    everything mapped so far written and a warning."""
+    from ..config import Config
+    from ..errors import StemmapError
+    from ..io.atomic import OutputDir
+    from ..progress import Steps
+
+    cfg = cfg or Config()
+    od = OutputDir(out_dir, force)
+    try:
+        with (steps or Steps(quiet)) as st:
+            summary = _run(source, od, cfg, st, crs, live_view)
+    except BaseException:
+        od.abort()
+        raise
+    summary["written"] = [str(p) for p in od.commit()]
+    if not summary["n_trees"] and not summary["counts"]["scans"]:
+        raise StemmapError(f"{getattr(source, 'path', 'the sensors')}: no usable laser scan")
+    return summary
+
+
+def _run(source, od, cfg, st, crs, live_view) -> dict:
+    from ..errors import StemmapError
+    s2 = cfg.slam2d
+    slam = TreeSlam(s2)
+    path_xy: list = []
+    t0 = time.perf_counter()
+    ended = None
+    next_trees = -np.inf
+    total = getattr(source, "n_scans", None) or None
+    with st.step("Tree-landmark SLAM", total=total) as advance:
+        try:
+            for kind, ev in source.events():
+                if kind == "scan":
+                    if slam.scan(ev):
+                        advance()
+                        if live_view is not None:
+                            path_xy.append((float(slam.pose[0]), float(slam.pose[1])))
+                            trees = None
+                            if ev.t >= next_trees:
+                                trees, next_trees = _live_trees(slam), ev.t + LIVE_TREES_EVERY_S
+                            live_view.publish(scan_xy=slam.last_scan_xy, pose=slam.pose, trees=trees, path=path_xy,
+                                              stats={"removed": slam.count.removed, "loops": slam.count.loop_closures})
+                elif kind == "fix":
+                    slam.fix(ev)
+                elif kind == "imu":
+                    slam.imu(*ev)
+        except StemmapError as exc:  # a log that breaks off: keep what was mapped
+            ended = f"the log ended early ({exc}); the map of the {slam.count.scans} scans before is kept"
+        except KeyboardInterrupt:
+            ended = f"interrupted after {slam.count.scans} scans; the map so far is kept"
+    t_slam = time.perf_counter() - t0
+    warnings = list(slam.count.warnings)
+    if ended:
+        warnings.append(ended)
+    if slam.count.backwards > 3:
+        warnings.append(f"{slam.count.backwards} scans in all had time stamps that went backwards and were skipped")
+    with st.step("Relaxing the map graph"):
+        slam.finish()
+    t, P = slam.path()
+    online = np.array(slam.path_online) if slam.path_online else np.zeros((0, 3))
+    # GNSS fusion
+    alignment, grid, utm = None, None, None
+    if s2.gnss and slam.fixes and len(t):
+        from .gnss import align_path
+        with st.step("Matching the path to the GNSS fixes"):
+            alignment, why = align_path(t, P[:, :2], slam.fixes, crs, theta_local=P[:, 2],
+                                        lever_arm_m=np.asarray(s2.gnss_lever_arm_m, float))
+        if alignment is None:
+            warnings.append(f"GNSS fixes not usable ({why}): the map is in the local frame (the first pose)")
+    elif not slam.fixes:
+        warnings.append("no GNSS in the log: the map is in the local frame (the first pose)")
+    diam, widening = slam.trees.final_diameters(s2.diameter_range_m, s2.divergence_mrad * 1e-3, slam.spacing or 0.0087)
+    mapped = slam.mapped()
+    if alignment is not None:
+        EN = alignment.to_grid(P[:, :2])
+        grid = {"E": EN[:, 0], "N": EN[:, 1], "heading_deg": np.degrees(wrap(P[:, 2] + alignment.theta))}
+        utm = np.full((slam.trees.n, 2), np.nan)
+        utm[mapped] = alignment.to_grid(slam.trees.xy[mapped])
+    from .outputs import tree_table, write_summary, write_trajectory, write_trees
+    with st.step("Writing outputs"):
+        write_trajectory(od.path("trajectory.csv"), t, P, online, grid)
+        trees, extra = tree_table(slam, diam, utm)
+        write_trees(od.path("trees.csv"), trees, extra)
+        summary = _summary(slam, source, trees, alignment, t, P, t_slam, warnings, cfg)
+        summary["map"]["beam_widening_mrad"] = round(1e3 * widening, 3)
+        summary["map"]["dropout_rate"] = round(slam.dropout_rate(), 4)
+        if trees:
+            from ..io.gis import write_trees_gis
+            gis_trees = trees
+            if alignment is not None:
+                from dataclasses import replace
+                gis_trees = [replace(tr, x=e["x_utm"], y=e["y_utm"]) for tr, e in zip(trees, extra)]
+            write_trees_gis(od.path("trees.gpkg"), od.path("trees.geojson"), gis_trees, None,
+                            alignment.crs if alignment is not None else None)
+    if trees:
+        from ..report.html import write_report
+        with st.step("Writing report.html"):
+            xy = np.column_stack([grid["E"], grid["N"]]) if grid is not None else P[:, :2]
+            write_report(od.path("report.html"), gis_trees, summary, trajectory=xy[::5],
+                         run_info=summary["run"], title="stemmap slam2d — tree map of a forest machine's drive")
+    summary["run"]["timings_s"] = dict(st.timings)
+    write_summary(od.path("summary.json"), summary)
+    for w in warnings:
+        st.log(f"[yellow]warning:[/] {w}")
+    return summary
+
+
+def _summary(slam: TreeSlam, source, trees, alignment, t, P, t_slam, warnings, cfg) -> dict:
+    c = slam.count
+    dist = float(np.hypot(*np.diff(P[:, :2], axis=0).T).sum()) if len(P) > 1 else 0.0
+    duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    n = slam.trees.n
+    st = slam.trees.status[:n]
+    return {
+        "n_trees": len(trees),
+        "inputs": {"log": str(getattr(source, "path", "live sensors")), "kind": getattr(source, "kind", "live"),
+                   "laser_topic": getattr(source, "laser_topic", None), "gnss_topic": getattr(source, "gnss_topic", None)},
+        "drive": {"scans": c.scans, "duration_s": round(duration, 3), "distance_m": round(dist, 2),
+                  "real_time_factor": round(duration / t_slam, 2) if t_slam > 0 else None},
+        "map": {"confirmed": int((st == CONFIRMED).sum()), "tentative": int((st == TENTATIVE).sum()),
+                "removed_by_ray_casting": int((st == REMOVED).sum()), "keyframes": len(slam.kfs),
+                "loop_closures": c.loop_closures},
+        "gnss": None if alignment is None else {
+            "crs": alignment.crs, "n_used": alignment.n_used, "n_outliers": alignment.n_outliers,
+            "rms_m": round(alignment.rms_m, 3), "sd_position_m": round(alignment.sd_pos_m, 3),
+            "sd_heading_deg": round(alignment.sd_heading_deg, 3), "fixes": c.fixes},
+        "counts": {k: v for k, v in vars(c).items() if k != "warnings"},
+        "warnings": warnings,
+        "run": {"settings": cfg.slam2d.model_dump(mode="json"), "slam_s": round(t_slam, 3)},
+    }
