@@ -33,6 +33,7 @@ class Association:
     tree: np.ndarray          # (k,) … and the tree indices they were matched to
     method: str               # "statistical", "batch" or "none"
     ambiguous: int = 0        # echoes with more than one tree in their gate
+    near_trees: int = 0       # echoes with a tree within 2 m of where they were predicted
 
 
 def statistical_gating(echo_w: np.ndarray, echo_var: np.ndarray, tree_xy: np.ndarray, tree_var: np.ndarray,
@@ -45,12 +46,19 @@ def statistical_gating(echo_w: np.ndarray, echo_var: np.ndarray, tree_xy: np.nda
     m2 = d2 / var
     inside = m2 < CHI2_2
     ambiguous = int((inside.sum(1) > 1).sum())
+    near = int((d2.min(1) < 4.0).sum())
     if not inside.any():
-        return Association(np.zeros(0, int), np.zeros(0, int), "statistical", ambiguous)
+        return Association(np.zeros(0, int), np.zeros(0, int), "statistical", ambiguous, near)
     cost = np.where(inside, m2, 1e6)
     ri, ci = linear_sum_assignment(cost)
     ok = inside[ri, ci]
-    return Association(ri[ok], ci[ok], "statistical", ambiguous)
+    return Association(ri[ok], ci[ok], "statistical", ambiguous, near)
+
+
+def statistical_failed(a: Association) -> bool:
+    """Statistical gating fails when an echo is ambiguous, or echoes predicted near known trees
+    stay unmatched (the prediction is off by more than its uncertainty says)."""
+    return bool(a.ambiguous) or len(a.echo) < min(a.near_trees, 3) or len(a.echo) < a.near_trees - 1
 
 
 def batch_gating(echo_l: np.ndarray, echo_w: np.ndarray, echo_d: np.ndarray, echo_var: np.ndarray,

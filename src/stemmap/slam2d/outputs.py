@@ -43,12 +43,12 @@ def write_trajectory(path, t, poses, online, grid=None) -> None:
     write_text(path, _csv(TRAJECTORY_COLUMNS, rows))
 
 
-def tree_table(slam, diameters: np.ndarray, utm: np.ndarray | None) -> tuple[list[Tree], list[dict]]:
-    """The confirmed trees as Tree records (local frame) and their extra columns."""
+def tree_table(slam, mapped: np.ndarray, diameters: np.ndarray, utm: np.ndarray | None) -> tuple[list[Tree], list[dict]]:
+    """The mapped trees (``slam.mapped()``) as Tree records (local frame) and their extra columns."""
     T = slam.trees
     scatter = T.scatter()
     trees, extra = [], []
-    for k, i in enumerate(slam.mapped()):
+    for k, i in enumerate(mapped):
         sd = 1 / np.sqrt(T.w_d[i])
         q = float(np.clip(1 - sd / 0.05, 0, 1) * min(1.0, T.n_seen[i] / 20))
         trees.append(Tree(tree_id=k + 1, x=float(T.xy[i, 0]), y=float(T.xy[i, 1]), z_ground=float("nan"),

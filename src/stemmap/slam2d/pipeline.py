@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import Slam2DConfig
 from ..io.log2d import Fix, Scan
-from .associate import Association, batch_gating, solve_pose, statistical_gating
+from .associate import Association, batch_gating, solve_pose, statistical_failed, statistical_gating
 from .echoes import EchoConfig, compact_beams, find_echoes, segments
 from .graph import CONFIRMED, REMOVED, TENTATIVE, Keyframes, TreeMap, between, compose, to_local, to_world, wrap
 from .negative import cast_through
@@ -198,7 +198,7 @@ class TreeSlam:
         if len(cand):
             t_var = 1 / T.w_xy[cand]
             assoc = statistical_gating(ew, e_var, T.xy[cand], t_var, self.var_xy, self.var_th, er)
-            if cfg.batch_gating and self._statistical_failed(assoc, ew, cand):
+            if cfg.batch_gating and statistical_failed(assoc):
                 gate = float(np.clip(3 * np.sqrt(self.var_xy + 400 * self.var_th) + 0.3, 0.6, 5.0))
                 batch = batch_gating(el, ew, ed, e_var, T.xy[cand], T.d_m[cand], t_var, gate)
                 if len(batch.echo) > len(assoc.echo):
@@ -240,15 +240,6 @@ class TreeSlam:
         T.status[:T.n][(T.status[:T.n] == TENTATIVE) & (seen >= cfg.confirm_sightings)] = CONFIRMED
         self._pending = (assoc, kf_new, el, e_var)
         return pose
-
-    def _statistical_failed(self, assoc: Association, ew: np.ndarray, cand: np.ndarray) -> bool:
-        """Statistical gating fails when an echo is ambiguous or echoes near known trees stay unmatched."""
-        if assoc.ambiguous:
-            return True
-        T = self.trees
-        d = np.hypot(*(ew[:, None, :] - T.xy[cand][None, :, :]).transpose(2, 0, 1))
-        expected = int((d.min(1) < 2.0).sum())
-        return len(assoc.echo) < min(expected, 3) or len(assoc.echo) < expected - 1
 
     def _note_old(self, trees: np.ndarray, t: float) -> None:
         """A loop closes when trees not seen for ``loop_age_s`` are seen again."""
@@ -477,7 +468,7 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
     from .outputs import tree_table, write_summary, write_trajectory, write_trees
     with st.step("Writing outputs"):
         write_trajectory(od.path("trajectory.csv"), t, P, online, grid)
-        trees, extra = tree_table(slam, diam, utm)
+        trees, extra = tree_table(slam, mapped, diam, utm)
         write_trees(od.path("trees.csv"), trees, extra)
         summary = _summary(slam, source, trees, alignment, t, P, t_slam, warnings, cfg)
         summary["map"]["beam_widening_mrad"] = round(1e3 * widening, 3)
