@@ -158,3 +158,19 @@ def test_removed_status_is_kept_out_of_the_active_trees():
     assert list(tm.active()) == [0, 1, 3, 4]
     pairs, length = tm.edges(k=1)
     assert len(pairs) and np.allclose(length, 1.0)
+
+
+def test_driver_conventions_for_no_return_follow_rep_117():
+    """+inf no return, NaN no evidence, whatever the driver sends: 0 or −inf (too close),
+    range_max itself (some drivers' "nothing"), ranges nearer than the machine's own body."""
+    from stemmap.slam2d.pipeline import no_return_as_inf
+    r = no_return_as_inf(np.array([0.0, -np.inf, np.nan, 0.3, 5.0, 20.0, 25.0, np.inf]), 0.5, 20.0)
+    assert np.isnan(r[:4]).all()
+    assert r[4] == 5.0 and np.isinf(r[5:]).all() and (r[5:] > 0).all()
+    # in ray casting a NaN beam is no evidence, an inf beam passes through
+    inc, a0 = np.radians(0.5), -np.pi / 2
+    tree = np.array([[8.0, 0.0]])
+    h, m = cast_through(tree, np.array([0.15]), np.full(361, np.nan), a0, inc, np.full(1, 0.05), 40.0)
+    assert h[0] == 0 and m[0] == 0
+    h, m = cast_through(tree, np.array([0.15]), np.full(361, np.inf), a0, inc, np.full(1, 0.05), 40.0)
+    assert m[0] >= 1

@@ -37,6 +37,15 @@ from .tilt import TiltFilter, level, unlevel
 FAILED_ODOMETRY_SD = (0.5, 0.1)  # a keyframe step whose scan matching failed: σ xy (m), θ (rad)
 
 
+def no_return_as_inf(ranges: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The ranges in REP 117's terms, whatever the driver's convention: +inf no return (also a
+    range at or beyond ``hi``: the scan's range_max or ours), NaN no evidence (an error, −inf or
+    anything nearer than ``lo``: too close, the machine itself, a driver's 0)."""
+    r = np.asarray(ranges, float)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isnan(r) | (r < lo), np.nan, np.where(r >= hi, np.inf, r))
+
+
 @dataclass
 class Counters:
     scans: int = 0
@@ -131,8 +140,9 @@ class TreeSlam:
             self.roll, self.pitch = self.tilt.roll, self.tilt.pitch
         # 1. the odometry's prediction, from the compact objects of the scan (trunks; not the
         #    ground where the tilted plane meets it, nor a thicket's front)
-        rr = np.where(np.isnan(ranges), np.inf, ranges)
-        valid = np.isfinite(rr) & (rr >= cfg.min_range_m) & (rr <= min(cfg.max_range_m, scan.range_max or np.inf))
+        rr = no_return_as_inf(ranges, max(cfg.min_range_m, scan.range_min or 0.0),
+                              min(cfg.max_range_m, scan.range_max if scan.range_max and scan.range_max > 0 else np.inf))
+        valid = np.isfinite(rr)
         segs = segments(rr, scan.angle_min + scan.angle_increment * np.arange(len(rr)), self.echo_cfg)
         compact = valid & compact_beams(rr, scan.angle_min, scan.angle_increment, self.echo_cfg, segs=segs)
         a = scan.angle_min + scan.angle_increment * np.flatnonzero(compact)
@@ -169,7 +179,7 @@ class TreeSlam:
         # 6. ray casting
         self._count_dropouts(rr)
         if cfg.ray_casting and self.trees.n:
-            self._ray_cast(ranges, scan, pose)
+            self._ray_cast(rr, scan, pose)
         # 7. keyframes, loops
         self._keyframe(t, odom)
         self.path_t.append(t)
@@ -284,8 +294,7 @@ class TreeSlam:
         sd = np.sqrt(1 / T.w_xy[act] + self.var_xy + rho[view] ** 2 * self.var_th)
         core = np.maximum(0.5 * T.d_m[act] - sd, 0.0)
         tol = 3 * cfg.noise_m + 2 * sd
-        hits, miss = cast_through(loc, core, ranges, scan.angle_min, scan.angle_increment, tol,
-                                  min(cfg.max_range_m, scan.range_max or np.inf))
+        hits, miss = cast_through(loc, core, ranges, scan.angle_min, scan.angle_increment, tol, cfg.max_range_m)
         T.hits[act] += hits
         T.misses[act] += miss
         T.hit_scans[act] += hits > 0
