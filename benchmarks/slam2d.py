@@ -119,6 +119,36 @@ def odometry_only(sim: Path, method: str) -> dict:
             "ms_per_scan": 1e3 * dt / len(P)}
 
 
+class GappyLog:
+    """A log whose laser and IMU fall silent for ``length`` scans from each of ``starts`` (a
+    sensor that dropped out and came back while the machine drove on); GNSS goes on."""
+
+    def __init__(self, path: Path, starts=(1500, 3000, 4500, 6000), length: int = 100):
+        from stemmap.io.log2d import open_log2d
+        self.log, self.path, self.kind = open_log2d(path), path, "ros1"
+        self.n_scans, self.laser_topic, self.gnss_topic = self.log.n_scans, None, None
+        self.starts, self.length = starts, length
+
+    def events(self):
+        k = 0
+        for kind, ev in self.log.events():
+            k += kind == "scan"
+            if kind != "fix" and any(a <= k < a + self.length for a in self.starts):
+                continue
+            yield kind, ev
+
+
+def gaps_run(sim: Path, out: Path) -> dict:
+    """The default SLAM on the drive with four 4 s gaps in the laser: relocalisation on the map."""
+    from stemmap.config import Config
+    from stemmap.slam2d.metrics import evaluate_run
+    from stemmap.slam2d.pipeline import run
+    s = run(GappyLog(sim / "log.bag"), out, Config(), quiet=True, force=True)
+    r = evaluate_run(out, sim)
+    r["gaps"] = s["counts"]["gaps"]
+    return r
+
+
 def markdown(results: dict, seeds: list[int]) -> str:
     lines = ["| variant | figure | " + " | ".join(f"seed {s}" for s in seeds) + " | median |",
              "|---|---|" + "---|" * (len(seeds) + 1)]
@@ -136,6 +166,7 @@ def main() -> None:
     ap.add_argument("--variants", default="all", help="all, default, or a comma-separated list of variant names")
     ap.add_argument("--data", type=Path, default=Path("/tmp/stemmap_atv"))
     ap.add_argument("--no-odometry", dest="odometry", action="store_false", help="skip the odometry-alone table")
+    ap.add_argument("--no-gaps", dest="gaps", action="store_false", help="skip the run with gaps in the laser")
     a = ap.parse_args()
     names = list(VARIANTS) if a.variants == "all" else ["default"] if a.variants == "default" else a.variants.split(",")
     a.data.mkdir(parents=True, exist_ok=True)
@@ -150,6 +181,15 @@ def main() -> None:
                   f"found {r['trees'].get('found_near_pct', 0):.1f} %, false {r['trees'].get('false_pct', 0):.1f} %, "
                   f"pos {r['trees'].get('position_rmse_m', float('nan')):.3f} m, d {r['trees'].get('diameter_rmse_cm', float('nan')):.2f} cm, "
                   f"{r['speed']['real_time_factor']}× real time", flush=True)
+    gaps = {}
+    if a.gaps:
+        for sd in a.seeds:
+            g = gaps_run(simulate(sd, a.data), a.data / f"out_seed{sd}_gaps")
+            gaps[str(sd)] = g
+            print(f"seed {sd} with {g['gaps']} laser gaps of 4 s: rel {g['trajectory']['relative_rmse_m']:.3f} m, "
+                  f"found {g['trees']['found_near_pct']:.1f} %, false {g['trees']['false_pct']:.1f} % "
+                  f"({g['trees']['false_on_distractors']} of {g['trees']['false']} on distractors), "
+                  f"pos {g['trees']['position_rmse_m']:.3f} m, d {g['trees']['diameter_rmse_cm']:.2f} cm", flush=True)
     odo = {}
     if a.odometry:
         for m in ("icp", "sog", "both"):
@@ -165,7 +205,15 @@ def main() -> None:
         md += "| method | " + " | ".join(f"seed {s}" for s in a.seeds) + " |\n|---|" + "---|" * len(a.seeds) + "\n"
         for m, per in odo.items():
             md += f"| {m} | " + " | ".join(f"{per[str(s)]['drift_end_pct']:.2f} ({per[str(s)]['ms_per_scan']:.2f})" for s in a.seeds) + " |\n"
-    (out / "slam2d_latest.json").write_text(json.dumps({"command": cmd, "results": results, "odometry_only": odo}, indent=1))
+    if gaps:
+        md += "\nFour 4 s gaps in the laser (and IMU) at scans 1500, 3000, 4500, 6000: the default SLAM relocalises:\n\n"
+        md += "| seed | path RMSE m | found % | false % (on distractors) | position m | diameter cm |\n|---|---|---|---|---|---|\n"
+        for sd, g in gaps.items():
+            tr, tm = g["trajectory"], g["trees"]
+            md += (f"| {sd} | {tr['relative_rmse_m']:.3f} | {tm['found_near_pct']:.1f} | {tm['false_pct']:.1f} "
+                   f"({tm['false_on_distractors']} of {tm['false']}) | {tm['position_rmse_m']:.3f} | {tm['diameter_rmse_cm']:.2f} |\n")
+    (out / "slam2d_latest.json").write_text(json.dumps({"command": cmd, "results": results, "odometry_only": odo,
+                                                        "laser_gaps": gaps}, indent=1))
     (out / "slam2d_latest.md").write_text(f"`{cmd}`\n\n" + md)
     print(md)
 

@@ -131,6 +131,29 @@ def test_bad_input_is_handled_and_nothing_mapped_is_lost(drive, result, tmp_path
     assert rows and all(r["x_utm"] == "" for r in rows)
 
 
+class Gappy(Mangled):
+    """The drive with the laser (and the IMU) silent for 4 s, twice: a sensor that dropped out
+    and came back while the machine drove on."""
+
+    def events(self):
+        k = 0
+        for kind, ev in self.log.events():
+            k += kind == "scan"
+            if kind != "fix" and (300 <= k < 400 or 700 <= k < 800):
+                continue
+            yield kind, ev
+
+
+def test_after_a_sensor_gap_the_machine_relocalises_on_its_map(drive, result, tmp_path):
+    _, ev = result
+    s = run(Gappy(drive / "log.bag", gnss=True), tmp_path / "o", Config(), quiet=True)
+    assert s["counts"]["gaps"] == 2 and any("relocalised" in w for w in s["warnings"])
+    ev2 = evaluate_run(tmp_path / "o", drive)
+    assert ev2["trajectory"]["relative_rmse_m"] < 0.15
+    assert ev2["trees"]["found_near_pct"] >= ev["trees"]["found_near_pct"] - 5
+    assert ev2["trees"]["false"] - ev2["trees"]["false_on_distractors"] <= 0.03 * ev2["trees"]["mapped"]
+
+
 def test_a_log_that_breaks_off_keeps_the_map_so_far(drive, tmp_path):
     s = run(Mangled(drive / "log.bag", gnss=True, break_after=600), tmp_path / "o", Config(), quiet=True)
     assert any("ended early" in w and "kept" in w for w in s["warnings"])
@@ -143,7 +166,8 @@ def test_user_mistakes_give_one_line_errors(drive, tmp_path):
                       (["slam2d", "-o", str(tmp_path / "b")], "either a LOG"),
                       (["slam2d", str(drive / "log.bag"), "-o", str(tmp_path / "c"), "--odometry", "xyz"], "icp, sog or both"),
                       (["slam2d", str(drive / "log.bag"), "-o", str(tmp_path / "d"), "--crs", "EPSG:4326"], "projected"),
-                      (["slam2d", "-o", str(tmp_path / "e"), "--laser", "http://x"], "sick://")):
+                      (["slam2d", "-o", str(tmp_path / "e"), "--laser", "http://x"], "sick://"),
+                      (["emulate", str(tmp_path / "missing.bag")], "no such")):
         r = runner.invoke(app, args)
         assert r.exit_code != 0 and "Traceback" not in r.output, r.output
         assert msg in r.output, (args, r.output)

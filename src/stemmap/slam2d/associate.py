@@ -25,6 +25,7 @@ from .graph import to_world, wrap
 
 CHI2_2 = float(chi2.ppf(0.99, 2))  # 9.21
 CHI2_1 = float(chi2.ppf(0.99, 1))  # 6.63
+MAX_HYPOTHESES = 1500              # batch gating's echo ↔ tree hypotheses, at most
 
 
 @dataclass
@@ -73,8 +74,8 @@ def batch_gating(echo_l: np.ndarray, echo_w: np.ndarray, echo_d: np.ndarray, ech
     hi, hj = np.nonzero((d < gate_m) & (np.abs(echo_d[:, None] - tree_d[None, :]) < 3 * sd_d + 0.1 * tree_d[None, :]))
     if len(hi) < min_group:
         return none
-    if len(hi) > 400:  # keep the nearest hypotheses (a very wide gate in a dense stand)
-        keep = np.argsort(d[hi, hj])[:400]
+    if len(hi) > MAX_HYPOTHESES:  # keep the nearest hypotheses (a very wide gate in a dense stand)
+        keep = np.argsort(d[hi, hj])[:MAX_HYPOTHESES]
         hi, hj = hi[keep], hj[keep]
     le = np.hypot(*(echo_l[hi][:, None, :] - echo_l[hi][None, :, :]).transpose(2, 0, 1))
     lt = np.hypot(*(tree_xy[hj][:, None, :] - tree_xy[hj][None, :, :]).transpose(2, 0, 1))

@@ -59,6 +59,7 @@ class Counters:
     unmatched_scans: int = 0
     removed: int = 0
     loop_closures: int = 0
+    gaps: int = 0
     fixes: int = 0
     imu: int = 0
     relax_s: float = 0.0
@@ -87,6 +88,8 @@ class TreeSlam:
         self._odom_prev = None
         self._odom_at_kf = None
         self._kf_failed = False
+        self._gap_sd = None  # the σ of the keyframe step across a gap in the scans
+        self.lost = False    # after a gap, until the echoes match known trees again
         self._last_relax_t = -np.inf
         self._old_seen: dict[int, float] = {}
         self._gyro: list[tuple[float, float]] = []
@@ -129,6 +132,8 @@ class TreeSlam:
             if c.backwards <= 3:
                 c.warnings.append(f"scan at t={t:.3f} s is not after the previous one ({self.last_t:.3f} s): skipped")
             return False
+        if self.path_t and t - self.last_t > cfg.max_gap_s:
+            self._lost_for(t - self.last_t, t)
         ranges = np.asarray(scan.ranges, float)
         bad = ~np.isfinite(ranges) & ~np.isinf(ranges)
         c.invalid_ranges += int(bad.sum())
@@ -178,7 +183,7 @@ class TreeSlam:
         self.pose = pose
         # 6. ray casting
         self._count_dropouts(rr)
-        if cfg.ray_casting and self.trees.n:
+        if cfg.ray_casting and self.trees.n and not self.lost:
             self._ray_cast(rr, scan, pose)
         # 7. keyframes, loops
         self._keyframe(t, odom)
@@ -208,12 +213,19 @@ class TreeSlam:
         if len(cand):
             t_var = 1 / T.w_xy[cand]
             assoc = statistical_gating(ew, e_var, T.xy[cand], t_var, self.var_xy, self.var_th, er)
-            if cfg.batch_gating and statistical_failed(assoc):
-                gate = float(np.clip(3 * np.sqrt(self.var_xy + 400 * self.var_th) + 0.3, 0.6, 5.0))
-                batch = batch_gating(el, ew, ed, e_var, T.xy[cand], T.d_m[cand], t_var, gate)
-                if len(batch.echo) > len(assoc.echo):
+            if (cfg.batch_gating or self.lost) and (statistical_failed(assoc) or self.lost):
+                gate = float(np.clip(3 * np.sqrt(self.var_xy + 400 * self.var_th) + 0.3, 0.6, cfg.max_gate_m))
+                batch = batch_gating(el, ew, ed, e_var, T.xy[cand], T.d_m[cand], t_var, gate,
+                                     min_group=4 if self.lost else 3)
+                if len(batch.echo) > len(assoc.echo) or self.lost:
                     assoc = batch
             assoc.tree = cand[assoc.tree]
+        if self.lost and len(assoc.echo) < max(4, 0.5 * int((er < cfg.map_range_m).sum())):
+            # still lost: the prediction, and nothing added to the map from a pose this unsure
+            c.unmatched_scans += 1
+            self._pending = None
+            return pred
+        self.lost = False
         pose = pred
         if len(assoc.echo):
             if assoc.method == "batch":
@@ -250,6 +262,23 @@ class TreeSlam:
         T.status[:T.n][(T.status[:T.n] == TENTATIVE) & (seen >= cfg.confirm_sightings)] = CONFIRMED
         self._pending = (assoc, kf_new, el, e_var)
         return pose
+
+    def _lost_for(self, gap: float, t: float) -> None:
+        """A gap in the scans (a sensor that dropped out and came back): the machine may have
+        moved ``max_speed_m_s`` × gap and turned; the laser odometry starts afresh, the pose's
+        uncertainty grows to match, and the map is left alone until a group of echoes matches
+        known trees again (batch gating, :meth:`_localise`)."""
+        cfg = self.cfg
+        self.odometry = ScanOdometry(method=cfg.odometry, max_range_m=cfg.max_range_m, min_range_m=cfg.min_range_m)
+        self._odom_prev = self._odom_at_kf = None
+        self._gap_sd = (cfg.max_speed_m_s * gap + 0.5, min(np.pi, cfg.max_turn_deg_s * np.pi / 180 * gap + 0.1))
+        self.var_xy += self._gap_sd[0] ** 2
+        self.var_th += self._gap_sd[1] ** 2
+        self.pose = compose(self.pose, np.array([self._v * gap, 0.0, 0.0]))  # it drove on, most likely
+        self.lost = True
+        self.count.gaps += 1
+        if self.count.gaps <= 3:
+            self.count.warnings.append(f"no scans for {gap:.1f} s before t={t:.3f} s: relocalised on the map")
 
     def _note_old(self, trees: np.ndarray, t: float) -> None:
         """A loop closes when trees not seen for ``loop_age_s`` are seen again."""
@@ -314,12 +343,13 @@ class TreeSlam:
             if not far:
                 return
             d = np.hypot(*step[:2])
-            sd = FAILED_ODOMETRY_SD if self._kf_failed else (0.01 + 0.02 * d, 0.002 + 0.02 * abs(step[2]))
+            sd = self._gap_sd or (FAILED_ODOMETRY_SD if self._kf_failed else (0.01 + 0.02 * d, 0.002 + 0.02 * abs(step[2])))
             k = K.add(t, self.pose, step, sd)
         else:
             k = K.add(t, self.pose, None)
         self._odom_at_kf = odom
         self._kf_failed = False
+        self._gap_sd = None
         if pend is not None:
             assoc, new, el, e_var = pend
             idx = list(assoc.echo) + [i for _, i in new]
