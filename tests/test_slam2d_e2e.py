@@ -59,7 +59,7 @@ def test_a_short_drive_maps_the_trees_and_the_path(result):
     assert tm["false"] - tm["false_on_distractors"] <= 0.03 * tm["mapped"]  # false trees not on a distractor
 
 
-def test_outputs_carry_local_and_utm_coordinates(result):
+def test_outputs_carry_local_and_utm_coordinates(drive, result):
     out, _ = result
     names = {p.name for p in out.iterdir()}
     assert {"trajectory.csv", "trees.csv", "trees.gpkg", "trees.geojson", "report.html", "summary.json"} <= names
@@ -69,6 +69,15 @@ def test_outputs_carry_local_and_utm_coordinates(result):
     s = json.loads((out / "summary.json").read_text())
     assert s["gnss"]["crs"] == "EPSG:32635" and s["n_trees"] == len(trees)
     assert 2.0 < s["map"]["beam_widening_mrad"] < 12.0  # calibrated on the drive (the sim's beam: 10 mrad, 2 of 7 rays)
+    # the stand density of the strip within 15 m of the path, against the truth's (no volume: no heights)
+    fig = s["plot"]
+    assert fig["volume_m3_per_ha"] is None and fig["area_m2"] > 1000
+    truth = _rows(drive / "truth_trees.csv")
+    path = np.array([(float(r["x"]), float(r["y"])) for r in _rows(drive / "truth_trajectory.csv")])
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(path).query(np.array([(float(r["x"]), float(r["y"])) for r in truth]))
+    true_per_ha = (d <= 15).sum() / (fig["area_m2"] / 1e4)
+    assert 0.85 < fig["stems_per_ha"] / true_per_ha < 1.25
     traj = _rows(out / "trajectory.csv")
     assert float(traj[0]["x"]) == 0 and float(traj[0]["y"]) == 0 and traj[-1]["x_utm"]
 

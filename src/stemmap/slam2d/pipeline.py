@@ -510,6 +510,7 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
         trees, extra = tree_table(slam, mapped, diam, utm)
         write_trees(od.path("trees.csv"), trees, extra)
         summary = _summary(slam, source, trees, alignment, t, P, t_slam, warnings, cfg)
+        summary.update(_stand_figures(trees, P[:, :2]))
         summary["map"]["beam_widening_mrad"] = round(1e3 * widening, 3)
         summary["map"]["dropout_rate"] = round(slam.dropout_rate(), 4)
         if trees:
@@ -531,6 +532,29 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
     for w in warnings:
         st.log(f"[yellow]warning:[/] {w}")
     return summary
+
+
+STRIP_M = 15.0  # the plot figures are those of the strip within this distance of the path, m
+
+
+def _stand_figures(trees, path_xy: np.ndarray, cell: float = 1.0) -> dict:
+    """Stems/ha, basal area/ha and the diameter classes of the strip within ``STRIP_M`` of the
+    path (its area counted on a 1 m grid); no volume: a 2D laser measures no heights."""
+    from scipy.spatial import cKDTree
+
+    from ..inventory import diameter_classes, plot_figures
+    if len(path_xy) < 2 or not trees:
+        return {}
+    lo, hi = path_xy.min(0) - STRIP_M, path_xy.max(0) + STRIP_M
+    gx, gy = np.meshgrid(np.arange(lo[0], hi[0], cell) + cell / 2, np.arange(lo[1], hi[1], cell) + cell / 2)
+    kd = cKDTree(path_xy[::2])
+    area = float(np.isfinite(kd.query(np.column_stack([gx.ravel(), gy.ravel()]), distance_upper_bound=STRIP_M)[0]).sum()) * cell ** 2
+    d, _ = kd.query(np.array([(tr.x, tr.y) for tr in trees]))
+    inside = [tr for tr, di in zip(trees, d) if di <= STRIP_M]
+    fig = plot_figures(inside, area)
+    fig["volume_m3_per_ha"] = None
+    return {"plot": fig, "diameter_classes": diameter_classes(inside, 5.0, area),
+            "area_method": f"the strip within {STRIP_M:g} m of the path"}
 
 
 def _summary(slam: TreeSlam, source, trees, alignment, t, P, t_slam, warnings, cfg) -> dict:
