@@ -119,7 +119,7 @@ class TreeMap:
         ``widening0`` (the configured beam width); returns the diameters (m) and w (rad)."""
         if not self._sight:
             return self.d_m[:self.n].copy(), widening0
-        i, d, w, r, W, near, _ = (np.concatenate(a) for a in zip(*self._sight))
+        i, r, W, near = (np.concatenate([a[k] for a in self._sight]) for k in (0, 3, 4, 5))
         has_near = np.bincount(i, r <= max_range_m, self.n) > 0
         use = ((r <= max_range_m) | ~has_near[i]) & np.isfinite(W) & np.isfinite(near)
         i, W, near = i[use], W[use], near[use]
@@ -130,7 +130,7 @@ class TreeMap:
         keep = np.ones(len(i), bool)
         R = np.maximum(0.5 * est, 0.01)
         sd = spacing / np.sqrt(6)  # (the span's quantisation, and the near range's noise)
-        for rnd in range(3):  # least squares of W ≈ w + 2R/ρ, coordinate descent; then trimmed
+        for _trim in range(3):  # least squares of W ≈ w + 2R/ρ, coordinate descent; then trimmed
             for _ in range(60):
                 g = 2 / (near + R[i])                          # dW/dR
                 num = np.bincount(i[keep], ((W - widen) * g)[keep], self.n)

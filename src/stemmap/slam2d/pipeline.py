@@ -74,7 +74,7 @@ class TreeSlam:
         self.echo_cfg = EchoConfig(min_range_m=cfg.min_range_m, max_range_m=cfg.max_range_m, jump_m=cfg.jump_m,
                                    divergence_rad=cfg.divergence_mrad * 1e-3, noise_m=cfg.noise_m,
                                    min_dbh_cm=cfg.min_dbh_cm, max_dbh_cm=cfg.max_dbh_cm)
-        self.odometry = ScanOdometry(method=cfg.odometry, max_range_m=cfg.max_range_m, min_range_m=cfg.min_range_m)
+        self.odometry = self._new_odometry()
         self.trees = TreeMap()
         self.kfs = Keyframes()
         self.pose = np.zeros(3)
@@ -96,7 +96,7 @@ class TreeSlam:
         self.tilt = TiltFilter()
         self.roll = self.pitch = 0.0
         self.fixes: list[Fix] = []
-        self.last_scan_xy = np.zeros((0, 2))
+        self._last_scan = (np.zeros((0, 2)), np.zeros(3), 0.0, 0.0)  # levelled later, for the live view only
         self._pending = None
         self._drop = [0, 0]  # (dropouts, beams that could have been one)
         self.spacing = 0.0
@@ -135,8 +135,7 @@ class TreeSlam:
         if self.path_t and t - self.last_t > cfg.max_gap_s:
             self._lost_for(t - self.last_t, t)
         ranges = np.asarray(scan.ranges, float)
-        bad = ~np.isfinite(ranges) & ~np.isinf(ranges)
-        c.invalid_ranges += int(bad.sum())
+        c.invalid_ranges += int(np.isnan(ranges).sum())
         c.scans += 1
         self.spacing = abs(float(scan.angle_increment))
         rate = self._yaw_rate(self.last_t, t)
@@ -148,10 +147,10 @@ class TreeSlam:
         rr = no_return_as_inf(ranges, max(cfg.min_range_m, scan.range_min or 0.0),
                               min(cfg.max_range_m, scan.range_max if scan.range_max and scan.range_max > 0 else np.inf))
         valid = np.isfinite(rr)
-        segs = segments(rr, scan.angle_min + scan.angle_increment * np.arange(len(rr)), self.echo_cfg)
+        angles = scan.angles()
+        segs = segments(rr, angles, self.echo_cfg)
         compact = valid & compact_beams(rr, scan.angle_min, scan.angle_increment, self.echo_cfg, segs=segs)
-        a = scan.angle_min + scan.angle_increment * np.flatnonzero(compact)
-        pts = rr[compact]
+        a, pts = angles[compact], rr[compact]
         pts = level(np.column_stack([pts * np.cos(a), pts * np.sin(a)]), self.roll, self.pitch)[0]
         odom = self.odometry.step(scan, rate, points=pts)
         m = self.odometry.last_match
@@ -191,10 +190,19 @@ class TreeSlam:
         self.path_online.append(pose.copy())
         self.path_kf.append(len(self.kfs) - 1)
         self.path_rel.append(between(self.kfs.poses[-1], pose))
-        pts = rr[valid]
-        a = scan.angle_min + scan.angle_increment * np.flatnonzero(valid)
-        self.last_scan_xy = to_world(pose, level(np.column_stack([pts * np.cos(a), pts * np.sin(a)]), self.roll, self.pitch)[0])
+        r, a = rr[valid], angles[valid]
+        self._last_scan = (np.column_stack([r * np.cos(a), r * np.sin(a)]), pose.copy(), self.roll, self.pitch)
         return True
+
+    @property
+    def last_scan_xy(self) -> np.ndarray:
+        """The latest scan's returns in the map frame (levelled), computed when asked (live view)."""
+        xy, pose, roll, pitch = self._last_scan
+        return to_world(pose, level(xy, roll, pitch)[0])
+
+    def _new_odometry(self) -> ScanOdometry:
+        cfg = self.cfg
+        return ScanOdometry(method=cfg.odometry, max_range_m=cfg.max_range_m, min_range_m=cfg.min_range_m)
 
     def _localise(self, echoes, pred: np.ndarray, t: float) -> np.ndarray:
         """Steps 3–5."""
@@ -249,15 +257,14 @@ class TreeSlam:
         new = np.ones(len(echoes), bool)
         new[assoc.echo] = False
         new &= er < cfg.map_range_m
-        kf_new = []
-        if new.any():
-            act = T.active()
-            for i in np.flatnonzero(new):
-                if len(act):
-                    gap = np.hypot(*(T.xy[act] - ew[i]).T) - 0.5 * (T.d_m[act] + ed[i])
-                    if gap.min() < 0.3:
-                        continue  # beside a mapped tree: the same tree or its shrub, not a new one
-                kf_new.append((T.add(ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i]), i))
+        act = T.active()
+        if new.any() and len(act):  # beside a mapped tree: the same tree or its shrub, not a new one
+            j = np.flatnonzero(new)
+            gap = np.hypot(*(T.xy[act][None, :, :] - ew[j][:, None, :]).transpose(2, 0, 1)) \
+                - 0.5 * (T.d_m[act][None, :] + ed[j][:, None])
+            new[j[gap.min(1) < 0.3]] = False
+        kf_new = [(T.add(ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i]), i)
+                  for i in np.flatnonzero(new)]
         seen = T.n_seen[:T.n]
         T.status[:T.n][(T.status[:T.n] == TENTATIVE) & (seen >= cfg.confirm_sightings)] = CONFIRMED
         self._pending = (assoc, kf_new, el, e_var)
@@ -269,7 +276,7 @@ class TreeSlam:
         uncertainty grows to match, and the map is left alone until a group of echoes matches
         known trees again (batch gating, :meth:`_localise`)."""
         cfg = self.cfg
-        self.odometry = ScanOdometry(method=cfg.odometry, max_range_m=cfg.max_range_m, min_range_m=cfg.min_range_m)
+        self.odometry = self._new_odometry()
         self._odom_prev = self._odom_at_kf = None
         self._gap_sd = (cfg.max_speed_m_s * gap + 0.5, min(np.pi, cfg.max_turn_deg_s * np.pi / 180 * gap + 0.1))
         self.var_xy += self._gap_sd[0] ** 2
