@@ -116,14 +116,37 @@ def inventory(
     divergence_mrad: Optional[float] = typer.Option(None, "--divergence-mrad", min=0.0, max=50.0, help="beam divergence of the sensor, mrad (VLP-16: 3; default: the config's, 0 = no correction); needs --trajectory"),
     reference: Optional[Path] = typer.Option(None, "--reference", help="field tally CSV to evaluate against (adds the evaluation to the report)"),
     crs: Optional[str] = typer.Option(None, "--crs", help="CRS of the input coordinates, e.g. EPSG:32632 (default: the files' own, if any; else a local frame in metres); written into trees.gpkg, trees.geojson and cloud.laz"),
+    tile_size: Optional[float] = typer.Option(None, "--tile-size", min=5.0, max=10000.0, help="process in square tiles of this side on Dask, m (for surveys larger than memory; the files are then parts of one survey in one frame, not stations; about 20–30 m per 10–25 M points of a tile keeps a worker under 3 GB); a stopped run resumes when run again with the same -o"),
+    buffer: float = typer.Option(3.0, "--buffer", min=0.0, max=100.0, help="with --tile-size: the margin each tile reads beyond its own square, m (≥ 2; a stem belongs to the tile holding its centre)"),
+    workers: int = typer.Option(0, "--workers", min=0, max=512, help="with --tile-size: Dask worker processes on this machine (0 = one per CPU core)"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="with --tile-size: address of a running Dask scheduler, e.g. tcp://HOST:8786 (instead of --workers; the workers must see the input files and -o OUT at the same paths: they read the tiles' parts from OUT/tiles)"),
+    memory_limit: Optional[str] = typer.Option(None, "--memory-limit", help="with --tile-size: memory of each local worker, e.g. 3GB (default: the machine's memory shared among the workers); a worker above it is restarted and its tile recomputed"),
+    write_cloud: bool = typer.Option(True, "--cloud/--no-cloud", help="with --tile-size: write the classified cloud, one LAZ per tile in OUT/cloud/ (a third pass over the points)"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
 ):
-    """Measure every tree of a plot: trees.csv, trees.gpkg, trees.geojson, summary.json, cloud.laz, report.html (and stations.csv for several stations)."""
+    """Measure every tree of a plot: trees.csv, trees.gpkg, trees.geojson, summary.json, cloud.laz, report.html (and stations.csv for several stations). With --tile-size: a survey of any size, tile by tile on Dask."""
     def body():
         from .pipeline import Plot, inventory as run
         cfg = _config(config)
+        if tile_size is None and (scheduler or workers or memory_limit or not write_cloud):
+            raise StemmapError("--workers, --scheduler, --memory-limit and --no-cloud are options of a tiled run: give --tile-size too")
+        if tile_size is not None:
+            if plot_radius is not None or plot_polygon is not None or trajectory is not None:
+                raise StemmapError("--plot-radius, --plot and --trajectory are not available with --tile-size")
+            if scheduler and workers:
+                raise StemmapError("--workers starts a local cluster, --scheduler uses a running one: give one of them")
+            from .tiles import inventory_tiled
+            res = inventory_tiled(list(paths), out_dir, cfg, tile_size=tile_size, buffer=buffer, workers=workers,
+                                  scheduler=scheduler, force=force, quiet=quiet, reference=reference,
+                                  cloud=write_cloud, memory_limit=memory_limit, crs=crs)
+            p, t = res.summary["plot"], res.summary["tiles"]
+            out.print(f"{res.summary['n_trees']} trees, {p['stems_per_ha']:.0f} stems/ha, basal area "
+                      f"{p['basal_area_m2_per_ha']:.1f} m²/ha; {t['tiles_computed']} tile(s) computed, "
+                      f"{t['tiles_reused']} kept from before", highlight=False)
+            _written(res.written, out_dir)
+            return
         if plot_radius is not None and plot_radius <= 0:
             raise StemmapError("--plot-radius must be positive (metres)")
         if plot_polygon is not None and plot_radius is not None:
@@ -323,17 +346,20 @@ def evaluate(
 
 @app.command()
 def simulate(
-    scenario: str = typer.Argument(..., help="tls-slope, tls-flat (stations of a levelled scanner), mls-loop (a handheld VLP-16 + IMU walked around a plot: ROS 2 bag, ROS 1 bag, map.laz) or atv-2d (a forest machine with a 2D laser, DGPS and IMU driving a strip-road loop twice through a 1 ha stand: ROS 1 bag, ROS 2 bag, CSV folder)"),
+    scenario: str = typer.Argument(..., help="tls-slope, tls-flat (stations of a levelled scanner), mls-loop (a handheld VLP-16 + IMU walked around a plot: ROS 2 bag, ROS 1 bag, map.laz), atv-2d (a forest machine with a 2D laser, DGPS and IMU driving a strip-road loop twice through a 1 ha stand: ROS 1 bag, ROS 2 bag, CSV folder) or mls-hectare (a backpack VLP-16 walked in lanes over a whole hectare, up to hundreds of millions of points written tile by tile: map.laz in UTM 33N, or one LAZ per walk tile with --split)"),
     out_dir: Path = OutOpt,
     seed: int = typer.Option(0, "--seed", help="random seed: the same seed gives the same scans"),
     plot: Optional[int] = typer.Option(None, "--plot", help="field plot (1–8 of the shared tally) that drives the stand (default: chosen by the seed)"),
     stations: int = typer.Option(5, "--stations", min=1, max=20, help="number of scanner stations"),
     spacing: float = typer.Option(5.0, "--spacing", min=0.5, max=50.0, help="distance between stations along the baseline, m"),
-    slope: Optional[float] = typer.Option(None, "--slope", min=0.0, max=60.0, help="ground slope, degrees (default: 30 for tls-slope, 2 for tls-flat, random 5–10 for mls-loop, random 2–5 for atv-2d (at most 20))"),
+    slope: Optional[float] = typer.Option(None, "--slope", min=0.0, max=60.0, help="ground slope, degrees (default: 30 for tls-slope, 2 for tls-flat, random 5–10 for mls-loop, random 2–5 for atv-2d (at most 20), random 5–15 for mls-hectare (at most 30))"),
     step: Optional[float] = typer.Option(None, "--step", min=0.05, max=5.0, help="angular step of the scanner, degrees (0.05–5; 0.25–0.6 realistic, default 0.25; larger is faster and sparser)"),
     duration: Optional[float] = typer.Option(None, "--duration", min=1.0, max=3600.0, help="mls-loop: length of the walk, s (default: the whole loop, about 90 s); atv-2d: length of the drive, s (default: the whole double loop, about 5 minutes)"),
     azimuth_step: Optional[float] = typer.Option(None, "--azimuth-step", min=0.1, max=5.0, help="mls-loop: VLP-16 azimuth step, degrees (0.2 = the real sensor at 10 Hz; larger is faster and sparser)"),
     pcap: bool = typer.Option(False, "--pcap", help="mls-loop: also write log.pcap, the same sweeps as the VLP-16's own packets (a Velodyne capture for `stemmap odometry`; about 1 MB per second of log)"),
+    points: Optional[str] = typer.Option(None, "--points", help="mls-hectare: target number of points of the map, a count with an optional K, M or G suffix (thousand, million, billion), e.g. 200M (default 20M; reached within ±10 % by the sensor's azimuth step, not by copying points)"),
+    size: Optional[float] = typer.Option(None, "--size", min=20.0, max=400.0, help="mls-hectare: side of the square scanned area, m (default 100 = 1 ha)"),
+    split: bool = typer.Option(False, "--split", help="mls-hectare: write one LAZ per walk tile (map_<row>_<col>.laz, overlapping like the files of a survey) instead of one map.laz"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
@@ -343,7 +369,20 @@ def simulate(
         from .sim import SCENARIOS, simulate as run
         if scenario not in SCENARIOS:
             raise StemmapError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-        if scenario == "mls-loop":
+        if scenario != "mls-hectare" and (points is not None or size is not None or split):
+            raise StemmapError(f"--points, --size and --split are options of the mls-hectare scenario, not of {scenario}")
+        if scenario == "mls-hectare":
+            given = [n for n, v in (("--pcap", pcap), ("--azimuth-step", azimuth_step), ("--duration", duration),
+                                    ("--step", step)) if v not in (None, False)]
+            if given:
+                raise StemmapError(f"{', '.join(given)}: not an option of mls-hectare (its density is set by --points)")
+            from .sim.hectare import parse_points
+            opts = {"points": parse_points(points)} if points is not None else {}
+            if size is not None:
+                opts["size_m"] = size
+            if split:
+                opts["split"] = True
+        elif scenario == "mls-loop":
             opts = {k: v for k, v in (("duration_s", duration), ("azimuth_step_deg", azimuth_step)) if v is not None}
             if pcap:
                 opts["pcap"] = True

@@ -20,23 +20,31 @@ from scipy.spatial import Delaunay, cKDTree
 
 from .config import TerrainConfig
 from .errors import StemmapError
+from .sampling import ground_sample, point_uniform
 
 
 def point_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0, max_tree: int = 300_000) -> float:
-    """Median nearest-neighbour distance of a random sample of points, m.
+    """Median nearest-neighbour distance of a sample of points, m.
 
-    Large clouds are thinned at random to ``max_tree`` points first; on surfaces spacing
-    scales with density^-1/2, so the thinned spacing is scaled back by sqrt(fraction)."""
+    Large clouds are thinned to about ``max_tree`` points first; on surfaces spacing scales
+    with density^-1/2, so the thinned spacing is scaled back by sqrt(fraction). Both the
+    thinning and the sample are chosen by the points' coordinates (``sampling``), so the
+    answer does not depend on the points' order (a COPC file's tiles come in its octree's
+    order). (``seed`` is kept for the callers.)"""
     n = len(xyz)
     if n < 2:
         return float("nan")
-    rng = np.random.default_rng(seed)
     scale = 1.0
+    u = point_uniform(xyz)
     if n > max_tree:
-        xyz = xyz[rng.choice(n, size=max_tree, replace=False)]
-        scale = np.sqrt(max_tree / n)
-        n = max_tree
-    idx = rng.choice(n, size=min(sample, n), replace=False) if n > sample else np.arange(n)
+        rate = max_tree / n
+        keep = u < rate
+        xyz, u = xyz[keep], u[keep] / rate  # (the kept numbers, uniform on [0, 1) again)
+        scale = np.sqrt(len(xyz) / n)
+        n = len(xyz)
+    idx = np.flatnonzero(u < sample / n) if n > sample else np.arange(n)
+    if n < 2 or len(idx) == 0:
+        return float("nan")
     # only distances are used, which do not depend on the tree's shape: the unbalanced tree
     # builds twice as fast
     d, _ = cKDTree(xyz, balanced_tree=False, compact_nodes=False).query(xyz[idx], k=2, workers=-1)
@@ -288,13 +296,11 @@ def fit_ground_plane(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> Plane
     """The reference's ground: a RANSAC plane (``ransac_plane``, inliers within
     ``plane_threshold_m``) through the grid minima (the lowest return of each cell: the ground,
     not the crowns), then moved to the mean of the returns within ``refine_band_m`` of it (a
-    minimum sits in the low tail of the range noise)."""
+    minimum sits in the low tail of the range noise). (Subsampled by ``fit_ground``.)"""
     cfg = cfg or TerrainConfig()
     xyz = np.asarray(xyz, float)
     if len(xyz) < 10:
         raise StemmapError("too few points to model the ground")
-    if len(xyz) > cfg.fit_points:
-        xyz = np.take(xyz, np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False), axis=0)
     cell = cfg.cell_size_m or auto_cell_size(xyz)
     minima = grid_minima(xyz, cell)
     if len(minima) < 3:
@@ -315,19 +321,22 @@ def fit_ground_plane(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> Plane
     return PlaneGround(pts, lo, cell, grid, np.asarray(coef, float), cell)
 
 
-def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None) -> GroundModel:
+def fit_ground(xyz: np.ndarray, cfg: TerrainConfig | None = None, sampled: bool = False) -> GroundModel:
     """Slope ground: grid minima (1), robust rejection (2), Delaunay surface (3), refinement
     of the vertices to the centre of the ground returns (4). With ``cfg.method =
-    "ransac-plane"``: ``fit_ground_plane``."""
+    "ransac-plane"``: ``fit_ground_plane``.
+
+    A cloud of more than ``cfg.fit_points`` is fitted to the subset ``sampling.ground_sample``
+    (chosen by the points' coordinates, so a tiled run gathers the same one from its tiles and
+    passes it with ``sampled=True``)."""
     cfg = cfg or TerrainConfig()
+    xyz = np.asarray(xyz, float)
+    if not sampled and len(xyz) > cfg.fit_points:  # a subset keeps ground returns in every cell
+        xyz = xyz[ground_sample(xyz, len(xyz), cfg.fit_points)]
     if cfg.method == "ransac-plane":
         return fit_ground_plane(xyz, cfg)
-    xyz = np.asarray(xyz, float)
     if len(xyz) < 10:
         raise StemmapError("too few points to model the ground")
-    if len(xyz) > cfg.fit_points:  # a random subset keeps ground returns in every cell
-        # (np.take: three times faster than fancy indexing of the rows, same points)
-        xyz = np.take(xyz, np.random.default_rng(0).choice(len(xyz), cfg.fit_points, replace=False), axis=0)
     cell = cfg.cell_size_m or auto_cell_size(xyz)
     minima = grid_minima(xyz, cell)
     keep = robust_minima(minima, cfg.outlier_m, cfg.max_slope_deg)

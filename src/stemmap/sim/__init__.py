@@ -23,7 +23,11 @@ IMU walked around a plot, written as a ROS 2 bag, a ROS 1 bag, a SLAM-quality ma
 the truth (see :mod:`.mls`, options :class:`.mls.MLSOptions`, e.g. ``duration_s``,
 ``azimuth_step_deg``); ``"atv-2d"``: a forest machine (2D laser, DGPS, IMU) driving a strip-road
 loop twice through a 1 ha stand, written as a ROS 1 bag, a ROS 2 bag and a CSV folder with the
-truth (see :mod:`.atv`, options :class:`.atv.ATVOptions`, e.g. ``duration_s``). ``plot``: tally plot id 1–8,
+truth (see :mod:`.atv`, options :class:`.atv.ATVOptions`, e.g. ``duration_s``); ``"mls-hectare"``: a
+backpack/handheld VLP-16 walked in lanes over a whole hectare (``size_m``), up to hundreds of millions
+of points (``points``, the target count) written tile by tile into map.laz (or one LAZ per walk tile
+with ``split``) in UTM 33N, never holding the whole scene (see :mod:`.hectare`, options
+:class:`.hectare.HectareOptions`). ``plot``: tally plot id 1–8,
 ``None`` (chosen by the seed) or ``"synthetic"``. Options: see :class:`ScenarioOptions`, e.g.
 ``n_stations``, ``spacing_m``, ``slope_deg``, ``angular_step_deg`` (1.0 = coarse, fast),
 ``noise_m``, ``max_range_m``, ``station_xy`` (explicit positions, world x up the slope).
@@ -57,6 +61,9 @@ def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps
     if scenario == "atv-2d":
         from .atv import run_atv
         return run_atv(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)
+    if scenario == "mls-hectare":
+        from .hectare import run_hectare
+        return run_hectare(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)
     if scenario == "mls-loop":
         from .mls import run_mls
         return run_mls(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)

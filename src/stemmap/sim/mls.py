@@ -249,6 +249,15 @@ def make_walk(rng: np.random.Generator, terrain, path_xy: np.ndarray, opt: MLSOp
     head_fine = np.unwrap(np.arctan2(tf[:, 1], tf[:, 0]))
     heading = np.interp(s, fine, head_fine)
     nrm = np.column_stack([-tan[:, 1], tan[:, 0]]) / np.maximum(np.linalg.norm(tan, axis=1), 1e-9)[:, None]
+    return Walk(gait(terrain, opt, tt, s, w, c, nrm, heading, r_ph, r_sl), float(tt[-1]), L)
+
+
+def gait(terrain, opt, tt: np.ndarray, s: np.ndarray, w: np.ndarray, c: np.ndarray, nrm: np.ndarray,
+         heading: np.ndarray, r_ph: np.random.Generator, r_sl: np.random.Generator) -> CubicSpline:
+    """The carried scanner's pose along a walked line (times ``tt``, distance walked ``s``, gait
+    intensity ``w``, centre ``c`` with its left normal ``nrm`` and heading): bobbing at the step
+    frequency, side sway and roll at half of it, pitch, slow wander; a spline of (x, y, z, yaw,
+    pitch, roll). ``opt``: stride_m, sway_deg, carry_height_m, bob_m."""
     step = 2 * np.pi * s / opt.stride_m
     ph = r_ph.uniform(0, 2 * np.pi, 6)
     sway = np.radians(opt.sway_deg)
@@ -258,8 +267,7 @@ def make_walk(rng: np.random.Generator, terrain, path_xy: np.ndarray, opt: MLSOp
     yaw = heading + (np.radians(1.5) * np.sin(step / 2 + ph[2]) + np.radians(4) * _slow(r_sl, tt, (4, 12))) * w
     roll = (0.75 * sway * np.sin(step / 2 + ph[3]) + 0.25 * sway * _slow(r_sl, tt)) * w
     pitch = (0.4 * sway * np.sin(step + ph[4]) + 0.5 * sway * _slow(r_sl, tt)) * w
-    sp = CubicSpline(tt, np.column_stack([xy, z, yaw, pitch, roll]))
-    return Walk(sp, float(tt[-1]), L)
+    return CubicSpline(tt, np.column_stack([xy, z, yaw, pitch, roll]))
 
 
 def drift_model(rng: np.random.Generator, t_end: float, drift_m: float, drift_deg: float):

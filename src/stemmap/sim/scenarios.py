@@ -34,7 +34,8 @@ from .tls import Scan, TLSSensor, rot_z, scan
 
 SCENARIOS = {"tls-slope": 30.0, "tls-flat": 2.0,
              "mls-loop": None,  # handheld VLP-16 + IMU (sim/mls.py: its own options; slope 5–10°)
-             "atv-2d": None}    # forest machine: 2D laser + DGPS + IMU, a strip-road loop driven twice (sim/atv.py)
+             "atv-2d": None,    # forest machine: 2D laser + DGPS + IMU, a strip-road loop driven twice (sim/atv.py)
+             "mls-hectare": None}  # backpack VLP-16 walked in lanes over 1 ha, written tile by tile (sim/hectare.py; slope 5–15°)
 
 
 @dataclass

@@ -133,6 +133,7 @@ def assign_crowns(xyz: np.ndarray, hag: np.ndarray, axes: list[StemAxis], radii:
     lo = np.array([qx.min(), qy.min()])
     ext = np.array([qx.max(), qy.max()]) - lo
     cell = max(0.2, float(ext.max()) / 3000.0)
+    lo = np.floor(lo / cell) * cell  # cells of a grid through the origin: a tile's are the whole's
     i_ = ((qx - lo[0]) / cell).astype(np.int64)  # ≥ 0: floor
     j_ = ((qy - lo[1]) / cell).astype(np.int64)
     nx, ny = int(i_.max()) + 1, int(j_.max()) + 1

@@ -38,6 +38,7 @@ from ..config import StemsConfig
 from ..errors import NoTreesError
 from ..geometry.circle import Circle, offsets_arc_deg, residuals
 from ..parallel import Background, map_items
+from ..sampling import spacing_sample, spatial_seed
 
 MIN_ARC_DEG = 60.0  # a trunk seen from one side still shows ≥ 60° of its circumference
 SUB_SLICES = 3  # vertical continuity: the circle must be found in most of these sub-slices
@@ -104,12 +105,43 @@ def slice_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0,
 
 
 def voxel_downsample(xyz: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Step 2: one point per occupied voxel (the first one); returns (points, counts)."""
-    ijk = np.floor((xyz - xyz.min(axis=0)) / voxel).astype(np.int64)
+    """Step 2: one point per occupied voxel (the first one); returns (points, counts). The
+    voxels are those of one grid through the frame's origin, whatever part of the cloud is
+    given (a tile sees the same voxels as the whole cloud)."""
+    ijk = np.floor(xyz / voxel).astype(np.int64)
+    ijk -= ijk.min(axis=0)
     span = ijk.max(axis=0) + 1
     key = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
     _, first, counts = np.unique(key, return_index=True, return_counts=True)
     return xyz[first], counts
+
+
+def slice_spacings(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig,
+                   sample: np.ndarray | None = None) -> dict[tuple[float, float], tuple[float, float]]:
+    """Step 2 for every slice (the detection slice and the ``upper_slices``): the point
+    spacing of its points and that of its voxels, m, from the columns of
+    ``sampling.spacing_sample`` (``sample``: the points of ``xyz`` that are that sample, when
+    ``xyz`` is not the whole cloud). A slice with fewer than 3 sampled points is left out (its
+    spacing is then measured on its own points)."""
+    if sample is None:
+        sample = spacing_sample(xyz, len(xyz))
+    idx = np.flatnonzero(sample)
+    h = hag[idx]
+    out = {}
+    for lo, hi in [(cfg.slice_low_m, cfg.slice_high_m)] + upper_slices(cfg):
+        sel = idx[(h >= lo) & (h < hi)]
+        if len(sel) < 3:
+            continue
+        pts = np.column_stack([xyz[sel, :2], hag[sel]])
+        spacing = float(np.median(cKDTree(pts).query(pts, k=2, workers=-1)[0][:, 1]))
+        vox, _ = voxel_downsample(pts, auto_sizes(spacing, cfg)[0])
+        spacing_v = float(np.median(cKDTree(vox).query(vox, k=2, workers=-1)[0][:, 1])) if len(vox) > 2 else spacing
+        out[_slice_key(lo, hi)] = (spacing, spacing_v)
+    return out
+
+
+def _slice_key(lo: float, hi: float) -> tuple[float, float]:
+    return round(float(lo), 3), round(float(hi), 3)
 
 
 def auto_sizes(spacing: float, cfg: StemsConfig) -> tuple[float, float, int]:
@@ -534,21 +566,23 @@ def _check_stem(h_pts, idx, c0, cfg, edges, band, lean_slack, r_lo, r_hi, min_po
 
 
 def detect_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
-                 seed: int = 0, workers: int = 0) -> list[StemCandidate]:
+                 seed: int = 0, workers: int = 0, spacings: dict | None = None) -> list[StemCandidate]:
     """Trunks in the detection slice: slice (1), spacing and voxels (2), vertical-surface
     filter (3), Euclidean clusters (4), stem-shaped RANSAC circles per cluster (5).
 
     The clusters are fitted on ``workers`` processes (0: one per core; see :mod:`..parallel`).
+    ``spacings``: the ``slice_spacings`` of the whole cloud when ``xyz`` is a tile of it.
     Raises NoTreesError with the reason when nothing stem-shaped is found.
     """
-    cands, stats = detect_stems_with_stats(xyz, hag, cfg, seed, workers)
+    cands, stats = detect_stems_with_stats(xyz, hag, cfg, seed, workers, spacings)
     if not cands:
         raise NoTreesError(_no_trees_reason(stats, cfg or StemsConfig()))
     return cands
 
 
 def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig | None = None,
-                            seed: int = 0, workers: int = 0) -> tuple[list[StemCandidate], SliceStats]:
+                            seed: int = 0, workers: int = 0,
+                            spacings: dict | None = None) -> tuple[list[StemCandidate], SliceStats]:
     """As ``detect_stems`` but never raises; also returns what the (breast-height) slice
     looked like. Stems hidden in that slice (a shrub or a neighbour in front of every
     station) are then looked for in the ``upper_slices`` (step 7)."""
@@ -558,11 +592,15 @@ def detect_stems_with_stats(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig |
     uppers = upper_slices(cfg)
     top = max([cfg.slice_high_m] + [hi for _, hi in uppers])
     band = np.flatnonzero((hag >= cfg.slice_low_m) & (hag < top))  # every slice's points, cut once
-    found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers, within=band)
+    if spacings is None:
+        spacings = slice_spacings(xyz, hag, cfg)
+    found, stats = slice_stems(xyz, hag, cfg, (seed, 0), workers=workers, within=band,
+                               spacings=spacings.get(_slice_key(cfg.slice_low_m, cfg.slice_high_m)))
     found = reject_rough(found)  # (a shrub's front must not hide the stem behind it from the uppers)
     for k, (lo, hi) in enumerate(uppers, start=1):
         found += slice_stems(xyz, hag, cfg.model_copy(update={"slice_low_m": lo, "slice_high_m": hi}),
-                             (seed, k), known=found, workers=workers, within=band)[0]
+                             (seed, k), known=found, workers=workers, within=band,
+                             spacings=spacings.get(_slice_key(lo, hi)))[0]
     return reject_rough(found), stats
 
 
@@ -584,23 +622,27 @@ class _ClusterWork:
     min_points: int
     everything: tuple
     seed: tuple[int, int]
+    keys: list[int]  # the clusters' ``spatial_seed``s
 
 
 def _cluster_stems(w: _ClusterWork, i: int) -> list[StemCandidate]:
-    """Step 5 for cluster i, with its own random stream."""
+    """Step 5 for cluster i, with its own random stream (keyed by where the cluster is, so a
+    tile draws the same numbers for it as the whole cloud)."""
     p = w.vox[w.clusters[i]]
-    rng = np.random.default_rng([*w.seed, i])
+    rng = np.random.default_rng([*w.seed, w.keys[i]])
     return stem_circles(p, p[:, 2], w.cfg, w.spacing, w.min_points, rng, w.everything)
 
 
 def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[int, int],
                 known: list[StemCandidate] | None = None, workers: int = 0,
-                within: np.ndarray | None = None) -> tuple[list[StemCandidate], SliceStats]:
+                within: np.ndarray | None = None,
+                spacings: tuple[float, float] | None = None) -> tuple[list[StemCandidate], SliceStats]:
     """Steps 1–5 in the slice ``cfg.slice_low_m``–``slice_high_m``. ``known``: stems found
     already (in a lower slice): their surroundings (radius + 0.5 m, room for a lean) are
     left out, so that only stems hidden lower down are found here. ``seed``: (run seed,
     slice number); every cluster draws from its own stream, so the result does not depend
-    on the number of ``workers``. ``within``: sorted indices of a height band holding the slice."""
+    on the number of ``workers``. ``within``: sorted indices of a height band holding the slice.
+    ``spacings``: the slice's (point, voxel) spacing from ``slice_spacings`` (else measured here)."""
     sel = breast_height_slice(hag, cfg, within)
     if known and len(sel):
         kxy = np.array([[c.x, c.y] for c in known])
@@ -610,12 +652,12 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[
     if len(sel) < 3:
         return [], SliceStats(len(sel), float("nan"), float("nan"), float("nan"), 0, 0, 0)
     pts = np.column_stack([xyz[sel, :2], hag[sel]])  # z = height above ground (slope-free)
-    spacing = slice_spacing(pts)
+    spacing = slice_spacing(pts) if spacings is None else spacings[0]
     voxel, dist, min_points = auto_sizes(spacing, cfg)
     vox, _ = voxel_downsample(pts, voxel)
     everything_tree = Background(cKDTree, vox[:, :2])  # (for step 5: built beside steps 3–4)
     knn = cKDTree(vox).query(vox, k=10, workers=-1) if len(vox) > 10 else None
-    spacing_v = slice_spacing(vox, knn_dist=None if knn is None else knn[0])
+    spacing_v = slice_spacing(vox, knn_dist=None if knn is None else knn[0]) if spacings is None else spacings[1]
     all_vox = vox
     vert = vertical_surface_mask(vox, nb=None if knn is None else knn[1])
     vox = vox[vert]
@@ -633,8 +675,12 @@ def slice_stems(xyz: np.ndarray, hag: np.ndarray, cfg: StemsConfig, seed: tuple[
         if np.ptp(p[:, 2]) < 0.5 * (cfg.slice_high_m - cfg.slice_low_m):  # a twig, not a trunk
             continue
         clusters.append(order[starts[lab]:starts[lab + 1]])
+    # in the order of where they are: the same stems win the overlaps in a tile as in the whole
+    keys = [spatial_seed(float(vox[c, 0].min()), float(vox[c, 1].min())) for c in clusters]
+    by_key = np.argsort(keys, kind="stable")
+    clusters, keys = [clusters[i] for i in by_key], [keys[i] for i in by_key]
     everything = (all_vox, everything_tree.result())  # (ready before the workers fork)
-    state = _ClusterWork(vox, clusters, cfg, max(spacing_v, voxel), min_points, everything, seed)
+    state = _ClusterWork(vox, clusters, cfg, max(spacing_v, voxel), min_points, everything, seed, keys)
     found: list[StemCandidate] = []
     h_mid = 0.5 * (cfg.slice_low_m + cfg.slice_high_m)
     for stems in map_items(_cluster_stems, len(clusters), state, workers):

@@ -44,6 +44,7 @@ from ..errors import NoTreesError
 from ..geometry.circle import Circle, fit_algebraic
 from ..inventory import Tree
 from ..parallel import Background, map_items
+from ..sampling import spatial_seed
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
 from .section import (AROUND_M, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
@@ -77,6 +78,38 @@ class StemMeasurement:
     quality: float = 0.0
     band: float = 0.02  # inlier band of the stem's circle fits (from the point spacing), m
     column: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    found_at: tuple[float, float] = (float("nan"), float("nan"))  # the candidate's x, y (which tile owns it)
+
+
+@dataclass
+class StandFigures:
+    """The plot-level figures every stem's measurement uses: the taper (step 3c; None when
+    unknown), the bark's noise level (median breast-height fit residual, m: a fit far rougher
+    is spoilt) and the candidates' point spacing (m: the crown voxels)."""
+    taper: float | None
+    noise_m: float
+    spacing_m: float
+
+
+def stand_contributions(measured: list["StemMeasurement"], candidates: list[StemCandidate], cfg: Config,
+                        keep=None) -> dict:
+    """What the stems give to the ``StandFigures``: each one's taper slope, its fit residual
+    and each candidate's spacing; ``keep(x, y)`` chooses the stems by where they were found
+    (a tile's own, so that the survey's figures are those of all its stems once)."""
+    ms = [sm for sm in measured if keep is None or keep(*sm.found_at)]
+    cs = [c for c in candidates if keep is None or keep(c.x, c.y)]
+    return {"slopes": taper_slopes(ms, cfg), "rmse": [float(sm.dbh.rmse) for sm in ms],
+            "spacing": [float(c.spacing_m) for c in cs]}
+
+
+def stand_figures(contributions: list[dict]) -> StandFigures:
+    """``StandFigures`` from the contributions of all the stems (of one cloud, or of every tile)."""
+    slopes = [v for c in contributions for v in c["slopes"]]
+    rmse = [v for c in contributions for v in c["rmse"]]
+    spacing = [v for c in contributions for v in c["spacing"]]
+    taper = float(np.clip(np.median(slopes), -0.03, 0.0)) if len(slopes) >= 3 else None
+    return StandFigures(taper, float(np.median(rmse)) if rmse else np.inf,
+                        float(np.median(spacing)) if spacing else 0.0)
 
 
 class ColumnIndex:
@@ -100,7 +133,7 @@ class ColumnIndex:
         self.xy = xy
 
     def query(self, x: float, y: float, radius: float) -> np.ndarray:
-        """Indices of the points within ``radius`` of (x, y)."""
+        """Indices of the points within ``radius`` of (x, y), in increasing order."""
         i0, j0 = np.floor((np.array([x, y]) - radius - self.lo) / self.cell).astype(int)
         i1, j1 = np.floor((np.array([x, y]) + radius - self.lo) / self.cell).astype(int)
         ii, jj = np.meshgrid(np.arange(max(i0, 0), i1 + 1), np.arange(max(j0, 0), min(j1, self.ny - 1) + 1), indexing="ij")
@@ -112,7 +145,7 @@ class ColumnIndex:
             return np.zeros(0, np.int64)
         idx = np.concatenate([self.order[self.start[p]:self.end[p]] for p in pos])
         d = np.hypot(self.xy[idx, 0] - x, self.xy[idx, 1] - y)
-        return idx[d <= radius]
+        return np.sort(idx[d <= radius])  # in the cloud's order (a tile's is the whole cloud's)
 
 
 def _fit_stem_circle(xy: np.ndarray, r_lo: float, r_hi: float, band: float, k: float,
@@ -350,17 +383,17 @@ def _theil_sen(H: np.ndarray, R: np.ndarray) -> tuple[float, float]:
     return float(np.median(R - b * H)), b
 
 
-def plot_taper(measured: list[StemMeasurement], cfg: Config, span_m: float = 4.0) -> float | None:
+def taper_slopes(measured: list[StemMeasurement], cfg: Config, span_m: float = 4.0) -> list[float]:
     """Step 3c: the plot's stem taper dr/dh (m of radius per m of height) just above breast
-    height: the median over the measured stems of their tracked radii's Theil–Sen slope over
-    ``span_m`` above breast height (None with fewer than three such stems)."""
+    height is the median over the measured stems (``stand_figures``; None with fewer than
+    three) of their tracked radii's Theil–Sen slope over ``span_m`` above breast height: these."""
     hb = cfg.measure.breast_height_m
     slopes = []
     for sm in measured:
         s = [q for q in sm.slices if hb <= q.h <= hb + span_m]
         if len(s) >= 6 and np.ptp([q.h for q in s]) >= 0.5 * span_m:
-            slopes.append(_theil_sen(np.array([q.h for q in s]), np.array([q.r for q in s]))[1])
-    return float(np.clip(np.median(slopes), -0.03, 0.0)) if len(slopes) >= 3 else None
+            slopes.append(float(_theil_sen(np.array([q.h for q in s]), np.array([q.r for q in s]))[1]))
+    return slopes
 
 
 def carried_down(slices: list[StemSlice], taper: float, hb: float) -> float:
@@ -472,13 +505,15 @@ class _Shared:
     voxel: float = 0.05
     gps_time: np.ndarray | None = None
     trajectory: object | None = None  # footprint.Trajectory in the frame of xyz
+    hag: np.ndarray | None = None  # heights above ground of xyz
 
 
 def _stem_of_candidate(st: _Shared, i: int):
     """Steps 1–3b for candidate i: ("measured", StemMeasurement), ("hidden", (slices, axis,
     column)) for a stem without a breast-height section, or None (not a trunk)."""
     cfg, m, cand = st.cfg, st.cfg.measure, st.candidates[i]
-    rng = np.random.default_rng([st.seed, i])  # per stem: the same result on any number of workers
+    # per stem, keyed by where it is: the same result on any number of workers and in any tile
+    rng = np.random.default_rng([st.seed, spatial_seed(cand.x, cand.y)])
     z0 = float(st.z0[i])
     # the lowest height tracking and DBH look at (the lowest tracking slice): ground points
     # below it are left out there (the crown base keeps the whole column: its voxel grid)
@@ -502,6 +537,7 @@ def _stem_of_candidate(st: _Shared, i: int):
     if sm is None:
         return None
     sm.band = band
+    sm.found_at = (cand.x, cand.y)
     return "measured", sm
 
 
@@ -532,9 +568,10 @@ def reference_of_stem(st: _Shared, t: int) -> ReferenceDBH:
     sm, cfg = st.measured[t], st.cfg
     m = cfg.measure
     threshold = m.reference_threshold_m or auto_threshold(sm.dbh.rmse, sm.band)
+    rng = np.random.default_rng([st.seed, spatial_seed(sm.dbh.cx, sm.dbh.cy), 8])
     return reference_dbh(st.xyz, sm.column, sm.axis, sm.dbh.r, slices_m=m.reference_slices_m,
                          threshold_m=threshold, r_limits=(cfg.stems.min_dbh_cm / 200, cfg.stems.max_dbh_cm / 200),
-                         rng=np.random.default_rng([st.seed, t, 8]), gps_time=st.gps_time,
+                         rng=rng, gps_time=st.gps_time,
                          trajectory=st.trajectory, divergence_mrad=m.divergence_mrad,
                          divergence_k=m.divergence_k, divergence_model=m.divergence_model)
 
@@ -555,7 +592,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
                   hag: np.ndarray | None = None, seed: int = 0,
                   progress: Callable[[int], None] | None = None, intensity: np.ndarray | None = None,
                   source: np.ndarray | None = None, index: ColumnIndex | None = None,
-                  gps_time: np.ndarray | None = None, trajectory=None) -> list[Tree]:
+                  gps_time: np.ndarray | None = None, trajectory=None, stand: StandFigures | None = None) -> list[Tree]:
     """Trees from stem candidates: track (1), axis (2), DBH (3) per stem, duplicates (7),
     crowns and heights (4), crown base (5), volume (6), the reference method's DBH (8).
 
@@ -566,25 +603,53 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
     ``hag``: heights above ground of ``xyz`` when already known; ``progress(n)`` is called
     after each candidate; ``intensity`` and ``source`` (station number) per point, when the
     cloud has them, let the DBH leave out weak returns at the stems' silhouettes; ``index``:
-    the cloud's ``ColumnIndex`` when already built (it is shared with ``label_points``). Raises NoTreesError when no candidate survives the measurement."""
+    the cloud's ``ColumnIndex`` when already built (it is shared with ``label_points``);
+    ``stand``: the survey's ``StandFigures`` when ``xyz`` is a tile of it (else those of these
+    stems). Raises NoTreesError when no candidate survives the measurement.
+
+    The two halves, ``measure_candidates`` (steps 1–3b, per stem) and ``finish_stems`` (the
+    rest, with the stand's figures), let a tiled run gather the figures of every tile between."""
+    st = shared_inputs(xyz, ground, candidates, cfg, hag, seed, intensity, source, index, gps_time, trajectory)
+    measured, hidden = measure_candidates(st, progress)
+    stand = stand or stand_figures([stand_contributions(measured, candidates, st.cfg)])
+    return finish_stems(st, measured, hidden, stand)
+
+
+def shared_inputs(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg: Config | None = None,
+                  hag: np.ndarray | None = None, seed: int = 0, intensity: np.ndarray | None = None,
+                  source: np.ndarray | None = None, index: "ColumnIndex | None" = None,
+                  gps_time: np.ndarray | None = None, trajectory=None) -> "_Shared":
+    """What every stem's measurement reads (``measure_stems``' arguments)."""
     cfg = cfg or Config()
-    m = cfg.measure
     xyz = np.asarray(xyz, float)
     if hag is None:
         hag = ground.height_above(xyz)
     index = index or ColumnIndex(xyz[:, :2])
     z0 = ground.z_at(np.array([[c.x, c.y] for c in candidates]).reshape(-1, 2))
-    state = _Shared(xyz, ground, candidates, cfg, index, z0, float(hag.max(initial=0.0)), seed, intensity, source,
-                    gps_time=gps_time, trajectory=trajectory)
+    return _Shared(xyz, ground, candidates, cfg, index, z0, float(hag.max(initial=0.0)), seed, intensity, source,
+                   gps_time=gps_time, trajectory=trajectory, hag=hag)
+
+
+def measure_candidates(state: "_Shared", progress: Callable[[int], None] | None = None):
+    """Steps 1–3b for every candidate: (measured stems, hidden ones) — nothing here depends on
+    the other stems."""
+    cfg = state.cfg
     measured: list[StemMeasurement] = []
     hidden = []  # stems without a breast-height section (found in an upper slice)
-    for kind, item in filter(None, map_items(_stem_of_candidate, len(candidates), state, cfg.workers, progress)):
+    for kind, item in filter(None, map_items(_stem_of_candidate, len(state.candidates), state, cfg.workers, progress)):
         (measured if kind == "measured" else hidden).append(item)
-    taper = plot_taper(measured, cfg)
+    return measured, hidden
+
+
+def finish_stems(state: "_Shared", measured: list, hidden: list, stand: StandFigures) -> list[Tree]:
+    """Steps 3c–8 with the stand's figures: sections, taper, duplicates, crowns, heights,
+    crown bases, volumes, the reference slices; the Tree rows."""
+    cfg, m, xyz, hag, ground = state.cfg, state.cfg.measure, state.xyz, state.hag, state.ground
+    candidates = state.candidates
+    taper = stand.taper
     # a breast-height fit far rougher than the plot's bark: a shrub or a neighbour's branch
     # across the slab
-    noise = float(np.median([sm.dbh.rmse for sm in measured])) if measured else np.inf
-    state.measured, state.taper, state.rough = measured, taper, ROUGH_FACTOR * noise
+    state.measured, state.taper, state.rough = measured, taper, ROUGH_FACTOR * stand.noise_m
     above = map_items(_section_of_stem, len(measured), state, cfg.workers)
     # without a section: a rough breast-height fit is replaced by the stem above it carried
     # down along the taper; a smooth one is blended with it
@@ -608,7 +673,7 @@ def measure_stems(xyz: np.ndarray, ground, candidates: list[StemCandidate], cfg:
                 sm.quality *= 0.5  # extrapolated, not measured
                 measured.append(sm)
     measured = remove_duplicates(measured)
-    candidates_spacing = float(np.median([c.spacing_m for c in candidates])) if candidates else 0.0
+    candidates_spacing = stand.spacing_m
     if not measured:
         raise NoTreesError(
             f"{len(candidates)} stem candidate(s) in the detection slice, but none gives a trunk "
