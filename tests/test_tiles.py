@@ -384,3 +384,18 @@ def test_a_running_scheduler_is_used(real_untiled, tmp_path):
     with dask.config.set({"distributed.comm.timeouts.connect": "3s"}), pytest.raises(StemmapError, match="cannot connect"):
         inventory_tiled([REAL_LAZ], tmp_path / "out2", Config(), tile_size=5.0, buffer=3.0, scheduler=addr,
                         quiet=True)
+
+
+@pytest.mark.slow
+def test_a_tile_too_big_for_its_worker_gives_a_clear_error_and_resumes(sim_scan, tmp_path):
+    """One worker with too little memory for a 60 m tile: Dask restarts it and retries the tile,
+    then the run stops with a one-line error; the same command with more memory resumes."""
+    scan, ref = sim_scan
+    out = tmp_path / "out"
+    with pytest.raises(StemmapError, match="killed its worker"):
+        inventory_tiled([scan], out, Config(), tile_size=60.0, buffer=3.0, workers=1, memory_limit="250MB",
+                        quiet=True, cloud=False)
+    res = inventory_tiled([scan], out, Config(), tile_size=60.0, buffer=3.0, workers=1, memory_limit="3GB",
+                          quiet=True, cloud=False)
+    assert res.summary["tiles"]["resumed"]
+    assert_same_trees(ref, _trees(out / "trees.csv"))

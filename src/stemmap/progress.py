@@ -56,3 +56,8 @@ class Steps:
     def log(self, msg: str) -> None:
         self.console.print(msg)
         logs.event("warning", msg)
+
+    def note(self, msg: str) -> None:
+        """Information, not a warning (e.g. what a resumed run kept)."""
+        self.console.print(msg)
+        logs.event("note", msg)

@@ -55,7 +55,8 @@ def _client(workers: int, scheduler: str | None, memory_limit: str | None):
             raise StemmapError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
     from ..parallel import cpu_count
     n = workers or cpu_count()
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    # (the dashboard on a free port: a user's own cluster may hold dask's 8787)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            memory_limit=memory_limit or "auto", silence_logs=50)
     return Client(cluster), cluster
 
@@ -91,6 +92,8 @@ def inventory_tiled(paths: list[Path], out: Path, cfg: Config, *, tile_size: flo
         client, cluster = _client(workers, scheduler, memory_limit)
         try:
             info["workers"] = len(client.scheduler_info()["workers"])
+            if client.dashboard_link:
+                steps.note(f"Dask dashboard: {client.dashboard_link}")
             info["scheduler"] = scheduler or "LocalCluster"
             survey.parts_dir = str(folder.dir / "parts")
             state = folder.load_survey()
@@ -98,7 +101,7 @@ def inventory_tiled(paths: list[Path], out: Path, cfg: Config, *, tile_size: flo
                 state = _first_pass(client, survey, tiles, cfg, steps)
                 folder.save_survey(state)
             else:
-                steps.log("first pass: kept from the interrupted run")
+                steps.note("first pass: kept from the interrupted run")
             survey.parts, survey.attrs = state["parts"], state["attrs"]
             ground, spacings = state["ground"], state["spacings"]
             trees, counts = _second_pass(client, survey, tiles, ground, spacings, cfg, folder, steps)
@@ -127,7 +130,9 @@ def _first_pass(client, survey: Survey, tiles, cfg: Config, steps: Steps) -> dic
     fit_points = cfg.terrain.fit_points
     per = max(1, FIRST_PASS_POINTS // max(1, max((b.count for b in survey.blocks), default=1)))
     runs = [list(range(k, min(k + per, len(survey.blocks)))) for k in range(0, len(survey.blocks), per)]
-    sv = client.scatter(survey, broadcast=True, hash=False)
+    # (the survey goes with every task, not scattered: a task whose worker died is rerun from
+    # the scheduler's copy, while scattered data dies with the workers that hold it)
+    sv = survey
     futures = [client.submit(work.sample_blocks, sv, r, tiles, n, fit_points, pure=False) for r in runs]
     copc = [i for i, f in enumerate(survey.files) if f.copc]
     futures += [client.submit(work.sample_copc, sv, i, t, n, fit_points, pure=False) for i in copc for t in tiles]
@@ -154,12 +159,19 @@ def _gather(client, futures, steps: Steps, label: str, on_result=None) -> list:
     """Results of ``futures`` in the order given, with a progress bar; ``on_result(i, r)`` as
     each arrives (in the order they finish)."""
     from dask.distributed import as_completed
+    from distributed.scheduler import KilledWorker
 
     index = {f.key: i for i, f in enumerate(futures)}
     out = [None] * len(futures)
     with steps.step(label, total=len(futures)) as advance:
         for f in as_completed(futures):
-            r = f.result()
+            try:
+                r = f.result()
+            except KilledWorker:
+                raise StemmapError(f"{label}: a task killed its worker again and again (out of memory?); the "
+                                   "finished tiles are kept: rerun with a larger --memory-limit or fewer "
+                                   "--workers and the same -o to resume (or a smaller --tile-size and --force "
+                                   "to start over)") from None
             i = index[f.key]
             out[i] = r
             if on_result is not None:
@@ -179,9 +191,8 @@ def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolde
     todo_b = [t for t in tiles if folder.done(t.name) is None]
     reused = len(tiles) - len(todo_b)
     if reused:
-        steps.log(f"{reused} of {len(tiles)} tiles finished before: kept")
-    sv = client.scatter(survey, broadcast=True, hash=False)
-    gv = client.scatter(ground, broadcast=True, hash=False)
+        steps.note(f"{reused} of {len(tiles)} tiles finished before: kept")
+    sv, gv = survey, folder.ground_file()  # (the ground read by each worker from the work folder, once)
     stats: dict[str, dict] = {}
 
     def keep_a(i, r):
@@ -225,8 +236,7 @@ def _third_pass(client, survey, tiles, ground, trees, folder: WorkFolder, steps:
     cloud_dir.mkdir(exist_ok=True)
     xy = np.array([[t.x, t.y] for t in trees])
     todo = [t for t in tiles if not folder.cloud_done(t.name)]
-    sv = client.scatter(survey, broadcast=True, hash=False)
-    gv = client.scatter(ground, broadcast=True, hash=False)
+    sv, gv = survey, folder.ground_file()  # (the ground read by each worker from the work folder, once)
     futures = []
     for t in todo:
         x0, y0, x1, y1 = t.box

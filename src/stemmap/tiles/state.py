@@ -4,6 +4,7 @@
   every setting; a rerun resumes only when its plan is the same;
 - ``survey.pkl``: the first pass's result (which tiles have parts of which blocks, the
   ground, the slice spacings, the scanned area), so a resumed run does not redo it;
+  ``ground.pkl``: the ground alone, which every worker reads once;
 - ``parts/<tile>/``: the tiles' points cut out of the input's blocks by the first pass
   (removed when the run is complete);
 - ``state/<tile>.pkl`` and ``<tile>.measured.json``: a tile's stems measured one by one (the
@@ -13,6 +14,7 @@
 """
 from __future__ import annotations
 
+import functools
 import json
 import pickle
 import shutil
@@ -76,8 +78,14 @@ class WorkFolder:
             return pickle.load(f)
 
     def save_survey(self, obj) -> None:
+        with atomic_path(self.dir / "ground.pkl") as tmp, open(tmp, "wb") as f:
+            pickle.dump(obj["ground"], f, protocol=pickle.HIGHEST_PROTOCOL)
         with atomic_path(self.dir / "survey.pkl") as tmp, open(tmp, "wb") as f:
             pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def ground_file(self) -> str:
+        """The survey's ground model, for the workers (``load_ground``)."""
+        return str(self.dir / "ground.pkl")
 
     def done(self, name: str) -> dict | None:
         p = self.dir / f"{name}.json"
@@ -112,3 +120,14 @@ class WorkFolder:
         """The tiles' inputs and half-way states: not needed once every tile is done."""
         shutil.rmtree(self.dir / "parts", ignore_errors=True)
         shutil.rmtree(self.dir / "state", ignore_errors=True)
+
+
+@functools.lru_cache(maxsize=2)
+def _ground(path: str, mtime_ns: int):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def load_ground(path: str):
+    """The ground model of ``ground.pkl`` (read once per worker process)."""
+    return _ground(path, Path(path).stat().st_mtime_ns)

@@ -21,6 +21,7 @@ import numpy as np
 from ..sampling import ground_sample, spacing_sample
 from .layout import Tile
 from .source import Block, Points, Survey, copc_points, read_tile, split_block
+from .state import load_ground
 
 
 def peak_rss_mb() -> float:
@@ -68,6 +69,11 @@ def _merge(parts: list[dict]) -> dict:
             "cells": np.unique(np.concatenate([p["cells"] for p in parts]))}
 
 
+def _ground(ground):
+    """The ground model, or the path of its ``ground.pkl``."""
+    return load_ground(ground) if isinstance(ground, str) else ground
+
+
 def _inputs(survey: Survey, tile: Tile, ground):
     """The buffered tile's points and their heights above the survey's ground."""
     pts = read_tile(survey, tile)
@@ -85,6 +91,7 @@ def measure_tile(survey: Survey, tile: Tile, ground, spacings: dict, cfg, state_
     from ..stems.detect import detect_stems
     from ..stems.measure import measure_candidates, shared_inputs, stand_contributions
 
+    ground = _ground(ground)
     t0 = time.perf_counter()
     pts, hag = _inputs(survey, tile, ground)
     cands, measured, hidden = [], [], []
@@ -114,6 +121,7 @@ def finish_tile(survey: Survey, tile: Tile, ground, stand, cfg, state_path: str)
     from ..errors import NoTreesError
     from ..stems.measure import finish_stems, shared_inputs
 
+    ground = _ground(ground)
     t0 = time.perf_counter()
     with open(state_path, "rb") as f:
         kept = pickle.load(f)
@@ -139,6 +147,7 @@ def write_tile_cloud(survey: Survey, tile: Tile, ground, trees: list, path: str)
     from ..pipeline import classify_points
     from ..stems.measure import label_points
 
+    ground = _ground(ground)
     t0 = time.perf_counter()
     pts = read_tile(survey, tile, box=tile.core)
     pts = pts.subset(tile.owns(pts.xyz[:, 0], pts.xyz[:, 1]))
