@@ -132,10 +132,9 @@ def _first_pass(client, survey: Survey, tiles, cfg: Config, steps: Steps) -> dic
     runs = [list(range(k, min(k + per, len(survey.blocks)))) for k in range(0, len(survey.blocks), per)]
     # (the survey goes with every task, not scattered: a task whose worker died is rerun from
     # the scheduler's copy, while scattered data dies with the workers that hold it)
-    sv = survey
-    futures = [client.submit(work.sample_blocks, sv, r, tiles, n, fit_points, pure=False) for r in runs]
+    futures = [client.submit(work.sample_blocks, survey, r, tiles, n, fit_points, pure=False) for r in runs]
     copc = [i for i, f in enumerate(survey.files) if f.copc]
-    futures += [client.submit(work.sample_copc, sv, i, t, n, fit_points, pure=False) for i in copc for t in tiles]
+    futures += [client.submit(work.sample_copc, survey, i, t, n, fit_points, pure=False) for i in copc for t in tiles]
     results = _gather(client, futures, steps, f"First pass over {n:,} points")
     parts: dict[str, list[int]] = {}
     for r in results:
@@ -192,14 +191,14 @@ def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolde
     reused = len(tiles) - len(todo_b)
     if reused:
         steps.note(f"{reused} of {len(tiles)} tiles finished before: kept")
-    sv, gv = survey, folder.ground_file()  # (the ground read by each worker from the work folder, once)
+    ground_file = folder.ground_file()  # (read by each worker from the work folder, once)
     stats: dict[str, dict] = {}
 
     def keep_a(i, r):
         folder.save_measured(r)
         stats[r["tile"]] = {k: r[k] for k in ("points", "seconds", "peak_rss_mb")}
 
-    futures = [client.submit(work.measure_tile, sv, t, gv, spacings, cfg, str(folder.state_path(t.name)),
+    futures = [client.submit(work.measure_tile, survey, t, ground_file, spacings, cfg, str(folder.state_path(t.name)),
                              pure=False) for t in todo_a]
     _gather(client, futures, steps, f"Tiles: {len(todo_a)} to measure", keep_a)
     stand = stand_figures([folder.measured(t.name)["stand"] for t in tiles])
@@ -210,7 +209,7 @@ def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolde
         s["seconds"] += r["seconds"]
         s["peak_rss_mb"] = max(s["peak_rss_mb"], r["peak_rss_mb"])
 
-    futures = [client.submit(work.finish_tile, sv, t, gv, stand, cfg, str(folder.state_path(t.name)), pure=False)
+    futures = [client.submit(work.finish_tile, survey, t, ground_file, stand, cfg, str(folder.state_path(t.name)), pure=False)
                for t in todo_b]
     _gather(client, futures, steps, f"Tiles: {len(todo_b)} to finish", keep_b)
     trees = [tree_from_json(d) for t in tiles for d in folder.done(t.name)["trees"]]
@@ -236,12 +235,12 @@ def _third_pass(client, survey, tiles, ground, trees, folder: WorkFolder, steps:
     cloud_dir.mkdir(exist_ok=True)
     xy = np.array([[t.x, t.y] for t in trees])
     todo = [t for t in tiles if not folder.cloud_done(t.name)]
-    sv, gv = survey, folder.ground_file()  # (the ground read by each worker from the work folder, once)
+    ground_file = folder.ground_file()  # (read by each worker from the work folder, once)
     futures = []
     for t in todo:
         x0, y0, x1, y1 = t.box
         near = [trees[i] for i in np.flatnonzero((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))]
-        futures.append(client.submit(work.write_tile_cloud, sv, t, gv, near, str(cloud_dir / f"{t.name}.laz"),
+        futures.append(client.submit(work.write_tile_cloud, survey, t, ground_file, near, str(cloud_dir / f"{t.name}.laz"),
                                      pure=False))
     res = _gather(client, futures, steps, f"Cloud: {len(todo)} tiles to write", lambda i, r: folder.save_cloud(r))
     return {"cloud_tiles_written": len(todo),

@@ -169,11 +169,6 @@ def _open_block(survey: Survey, b: Block):
                                        f"({exc.__class__.__name__}: {exc})") from None
 
 
-def read_block(survey: Survey, b: Block) -> Points:
-    """The points (xyz) of block ``b``, by seeking into its file."""
-    return _to_points(_open_block(survey, b)[1], survey.files[b.file], survey.offset, None)
-
-
 def part_path(survey: Survey, tile_name: str, block: int) -> Path:
     return Path(survey.parts_dir) / tile_name / f"{block:07d}.laz"
 

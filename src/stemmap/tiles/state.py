@@ -2,9 +2,9 @@
 
 - ``plan.json``: the inputs (path, points, size, modification time), the tile layout and
   every setting; a rerun resumes only when its plan is the same;
-- ``survey.pkl``: the first pass's result (which tiles have parts of which blocks, the
-  ground, the slice spacings, the scanned area), so a resumed run does not redo it;
-  ``ground.pkl``: the ground alone, which every worker reads once;
+- ``survey.pkl`` and ``ground.pkl``: the first pass's result (which tiles have parts of which
+  blocks, the slice spacings, the scanned area; the ground, which every worker reads once),
+  so a resumed run does not redo it;
 - ``parts/<tile>/``: the tiles' points cut out of the input's blocks by the first pass
   (removed when the run is complete);
 - ``state/<tile>.pkl`` and ``<tile>.measured.json``: a tile's stems measured one by one (the
@@ -75,13 +75,15 @@ class WorkFolder:
         if not p.exists():
             return None
         with open(p, "rb") as f:
-            return pickle.load(f)
+            return dict(pickle.load(f), ground=load_ground(self.ground_file()))
 
     def save_survey(self, obj) -> None:
+        """The first pass: the ground into ``ground.pkl`` (first: ``survey.pkl`` marks the pass done), the rest into ``survey.pkl``."""
         with atomic_path(self.dir / "ground.pkl") as tmp, open(tmp, "wb") as f:
             pickle.dump(obj["ground"], f, protocol=pickle.HIGHEST_PROTOCOL)
+        rest = {k: v for k, v in obj.items() if k != "ground"}
         with atomic_path(self.dir / "survey.pkl") as tmp, open(tmp, "wb") as f:
-            pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump(rest, f, protocol=pickle.HIGHEST_PROTOCOL)
 
     def ground_file(self) -> str:
         """The survey's ground model, for the workers (``load_ground``)."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..sampling import ground_sample, spacing_sample
 from .layout import Tile
-from .source import Block, Points, Survey, copc_points, read_tile, split_block
+from .source import Survey, copc_points, read_tile, split_block
 from .state import load_ground
 
 
@@ -161,4 +161,4 @@ def write_tile_cloud(survey: Survey, tile: Tile, ground, trees: list, path: str)
             "peak_rss_mb": round(peak_rss_mb(), 1)}
 
 
-__all__ = ["sample_blocks", "sample_copc", "measure_tile", "finish_tile", "write_tile_cloud", "Block", "Points"]
+__all__ = ["sample_blocks", "sample_copc", "measure_tile", "finish_tile", "write_tile_cloud"]
