@@ -103,14 +103,13 @@ def inventory_tiled(paths: list[Path], out: Path, cfg: Config, *, tile_size: flo
             else:
                 steps.note("first pass: kept from the interrupted run")
             survey.parts, survey.attrs = state["parts"], state["attrs"]
-            ground, spacings = state["ground"], state["spacings"]
-            trees, counts = _second_pass(client, survey, tiles, ground, spacings, cfg, folder, steps)
+            trees, counts = _second_pass(client, survey, tiles, state["spacings"], cfg, folder, steps)
             info.update(counts)
             trees = _number(trees)
             if not trees:
                 raise NoTreesError(f"no trees found in any of the {len(tiles)} tiles")
             if cloud:
-                info.update(_third_pass(client, survey, tiles, ground, trees, folder, steps))
+                info.update(_third_pass(client, survey, tiles, trees, folder, steps))
             folder.remove_parts()  # (the tiles' inputs: not needed once every tile is done)
         finally:
             client.close()
@@ -122,7 +121,8 @@ def inventory_tiled(paths: list[Path], out: Path, cfg: Config, *, tile_size: flo
 
 
 def _first_pass(client, survey: Survey, tiles, cfg: Config, steps: Steps) -> dict:
-    """(1) Blocks' boxes and the coordinate-hashed samples; the ground and the slice spacings."""
+    """(1) Every block cut into the tiles' parts, and the coordinate-hashed samples; the ground
+    and the slice spacings."""
     from ..stems.detect import slice_spacings
     from ..terrain import fit_ground
 
@@ -155,7 +155,7 @@ def _first_pass(client, survey: Survey, tiles, cfg: Config, steps: Steps) -> dic
 
 
 def _gather(client, futures, steps: Steps, label: str, on_result=None) -> list:
-    """Results of ``futures`` in the order given, with a progress bar; ``on_result(i, r)`` as
+    """Results of ``futures`` in the order given, with a progress bar; ``on_result(r)`` as
     each arrives (in the order they finish)."""
     from dask.distributed import as_completed
     from distributed.scheduler import KilledWorker
@@ -174,13 +174,13 @@ def _gather(client, futures, steps: Steps, label: str, on_result=None) -> list:
             i = index[f.key]
             out[i] = r
             if on_result is not None:
-                on_result(i, r)
+                on_result(r)
             f.release()
             advance()
     return out
 
 
-def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolder, steps: Steps):
+def _second_pass(client, survey, tiles, spacings, cfg, folder: WorkFolder, steps: Steps):
     """(2) Every tile without a result: its stems measured one by one (kept in the work
     folder), the survey's stand figures from every tile's own stems, then its trees; each
     result kept in the work folder as it arrives."""
@@ -194,7 +194,7 @@ def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolde
     ground_file = folder.ground_file()  # (read by each worker from the work folder, once)
     stats: dict[str, dict] = {}
 
-    def keep_a(i, r):
+    def keep_a(r):
         folder.save_measured(r)
         stats[r["tile"]] = {k: r[k] for k in ("points", "seconds", "peak_rss_mb")}
 
@@ -203,7 +203,7 @@ def _second_pass(client, survey, tiles, ground, spacings, cfg, folder: WorkFolde
     _gather(client, futures, steps, f"Tiles: {len(todo_a)} to measure", keep_a)
     stand = stand_figures([folder.measured(t.name)["stand"] for t in tiles])
 
-    def keep_b(i, r):
+    def keep_b(r):
         folder.save_tile(r)
         s = stats.setdefault(r["tile"], {"points": 0, "seconds": 0.0, "peak_rss_mb": 0.0})
         s["seconds"] += r["seconds"]
@@ -229,7 +229,7 @@ def _number(trees: list) -> list:
     return trees
 
 
-def _third_pass(client, survey, tiles, ground, trees, folder: WorkFolder, steps: Steps) -> dict:
+def _third_pass(client, survey, tiles, trees, folder: WorkFolder, steps: Steps) -> dict:
     """(3) The classified cloud, ``OUT/cloud/<tile>.laz``."""
     cloud_dir = folder.out / "cloud"
     cloud_dir.mkdir(exist_ok=True)
@@ -242,7 +242,7 @@ def _third_pass(client, survey, tiles, ground, trees, folder: WorkFolder, steps:
         near = [trees[i] for i in np.flatnonzero((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))]
         futures.append(client.submit(work.write_tile_cloud, survey, t, ground_file, near, str(cloud_dir / f"{t.name}.laz"),
                                      pure=False))
-    res = _gather(client, futures, steps, f"Cloud: {len(todo)} tiles to write", lambda i, r: folder.save_cloud(r))
+    res = _gather(client, futures, steps, f"Cloud: {len(todo)} tiles to write", folder.save_cloud)
     return {"cloud_tiles_written": len(todo),
             "cloud_peak_rss_mb": max((r["peak_rss_mb"] for r in res), default=None)}
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..sampling import ground_sample, spacing_sample
 from .layout import Tile
-from .source import Survey, copc_points, read_tile, split_block
+from .source import Points, Survey, copc_points, read_tile, split_block
 from .state import load_ground
 
 
@@ -69,18 +69,22 @@ def _merge(parts: list[dict]) -> dict:
             "cells": np.unique(np.concatenate([p["cells"] for p in parts]))}
 
 
-def _ground(ground):
-    """The ground model, or the path of its ``ground.pkl``."""
-    return load_ground(ground) if isinstance(ground, str) else ground
-
-
 def _inputs(survey: Survey, tile: Tile, ground):
     """The buffered tile's points and their heights above the survey's ground."""
     pts = read_tile(survey, tile)
     return pts, ground.height_above(pts.xyz)
 
 
-def measure_tile(survey: Survey, tile: Tile, ground, spacings: dict, cfg, state_path: str) -> dict:
+def _measurement(pts: Points, hag: np.ndarray, ground, candidates: list, cfg):
+    """``measure_stems``' shared inputs for a tile, on one process (Dask runs the tiles in parallel)."""
+    from ..stems.measure import shared_inputs
+
+    return shared_inputs(pts.xyz, ground, candidates, cfg.model_copy(update={"workers": 1}), hag, cfg.seed,
+                         pts.attrs.get("intensity"), pts.attrs.get("point_source_id"),
+                         gps_time=pts.attrs.get("gps_time"))
+
+
+def measure_tile(survey: Survey, tile: Tile, ground_file: str, spacings: dict, cfg, state_path: str) -> dict:
     """Second pass, first half, for one tile: stems detected and each measured on its own
     (``measure_candidates``), kept in ``state_path``; returns what the tile's own stems give to
     the survey's ``StandFigures``."""
@@ -89,9 +93,9 @@ def measure_tile(survey: Survey, tile: Tile, ground, spacings: dict, cfg, state_
     from ..errors import NoTreesError
     from ..io.atomic import atomic_path
     from ..stems.detect import detect_stems
-    from ..stems.measure import measure_candidates, shared_inputs, stand_contributions
+    from ..stems.measure import measure_candidates, stand_contributions
 
-    ground = _ground(ground)
+    ground = load_ground(ground_file)
     t0 = time.perf_counter()
     pts, hag = _inputs(survey, tile, ground)
     cands, measured, hidden = [], [], []
@@ -100,11 +104,8 @@ def measure_tile(survey: Survey, tile: Tile, ground, spacings: dict, cfg, state_
             cands = detect_stems(pts.xyz, hag, cfg.stems, seed=cfg.seed, workers=1, spacings=spacings)
         except NoTreesError:
             cands = []
-    cfg1 = cfg.model_copy(update={"workers": 1})  # one process per worker: Dask runs the tiles in parallel
     if cands:
-        st = shared_inputs(pts.xyz, ground, cands, cfg1, hag, cfg.seed, pts.attrs.get("intensity"),
-                           pts.attrs.get("point_source_id"), gps_time=pts.attrs.get("gps_time"))
-        measured, hidden = measure_candidates(st)
+        measured, hidden = measure_candidates(_measurement(pts, hag, ground, cands, cfg))
     with atomic_path(state_path) as tmp, open(tmp, "wb") as f:
         pickle.dump({"candidates": cands, "measured": measured, "hidden": hidden}, f, protocol=pickle.HIGHEST_PROTOCOL)
     own = lambda x, y: bool(tile.owns(np.array([x]), np.array([y]))[0])  # noqa: E731
@@ -113,26 +114,24 @@ def measure_tile(survey: Survey, tile: Tile, ground, spacings: dict, cfg, state_
             "peak_rss_mb": round(peak_rss_mb(), 1)}
 
 
-def finish_tile(survey: Survey, tile: Tile, ground, stand, cfg, state_path: str) -> dict:
+def finish_tile(survey: Survey, tile: Tile, ground_file: str, stand, cfg, state_path: str) -> dict:
     """Second pass, second half, for one tile: the rest of the measurement with the survey's
     ``StandFigures`` (``finish_stems``); the trees whose centre the tile owns."""
     import pickle
 
     from ..errors import NoTreesError
-    from ..stems.measure import finish_stems, shared_inputs
+    from ..stems.measure import finish_stems
 
-    ground = _ground(ground)
+    ground = load_ground(ground_file)
     t0 = time.perf_counter()
     with open(state_path, "rb") as f:
         kept = pickle.load(f)
     trees = []
     if kept["measured"] or kept["hidden"]:
         pts, hag = _inputs(survey, tile, ground)
-        cfg1 = cfg.model_copy(update={"workers": 1})
-        st = shared_inputs(pts.xyz, ground, kept["candidates"], cfg1, hag, cfg.seed, pts.attrs.get("intensity"),
-                           pts.attrs.get("point_source_id"), gps_time=pts.attrs.get("gps_time"))
         try:
-            trees = finish_stems(st, kept["measured"], kept["hidden"], stand)
+            trees = finish_stems(_measurement(pts, hag, ground, kept["candidates"], cfg), kept["measured"],
+                                 kept["hidden"], stand)
         except NoTreesError:
             trees = []
     owned = [t for t in trees if tile.owns(np.array([t.x]), np.array([t.y]))[0]]
@@ -140,14 +139,14 @@ def finish_tile(survey: Survey, tile: Tile, ground, stand, cfg, state_path: str)
             "peak_rss_mb": round(peak_rss_mb(), 1)}
 
 
-def write_tile_cloud(survey: Survey, tile: Tile, ground, trees: list, path: str) -> dict:
+def write_tile_cloud(survey: Survey, tile: Tile, ground_file: str, trees: list, path: str) -> dict:
     """Third pass for one tile: its core's points with classes and ``tree_id`` into ``path``."""
     from ..cloud import Cloud
     from ..io import write_cloud
     from ..pipeline import classify_points
     from ..stems.measure import label_points
 
-    ground = _ground(ground)
+    ground = load_ground(ground_file)
     t0 = time.perf_counter()
     pts = read_tile(survey, tile, box=tile.core)
     pts = pts.subset(tile.owns(pts.xyz[:, 0], pts.xyz[:, 1]))
