@@ -360,6 +360,10 @@ def simulate(
     points: Optional[str] = typer.Option(None, "--points", help="mls-hectare: target number of points of the map, a count with an optional K, M or G suffix (thousand, million, billion), e.g. 200M (default 20M; reached within ±10 % by the sensor's azimuth step, not by copying points)"),
     size: Optional[float] = typer.Option(None, "--size", min=20.0, max=400.0, help="mls-hectare: side of the square scanned area, m (default 100 = 1 ha)"),
     split: bool = typer.Option(False, "--split", help="mls-hectare: write one LAZ per walk tile (map_<row>_<col>.laz, overlapping like the files of a survey) instead of one map.laz"),
+    grow: Optional[float] = typer.Option(None, "--grow", help="tls-slope, tls-flat: scan the same stand again this many years later (years, > 0, at most 50): campaign_1/ and campaign_2/ (grown stand, stations placed afresh, new headings) + truth_growth.csv/.json"),
+    mortality: Optional[float] = typer.Option(None, "--mortality", help="with --grow: fraction of the trees (plot and surround) that die between the campaigns, 0–0.9 (default 0.2; small trees die first)"),
+    ingrowth: Optional[float] = typer.Option(None, "--ingrowth", help="with --grow: new trees (DBH 8–11 cm) between the campaigns as a fraction of the first campaign's trees, 0–1 (default 0.1)"),
+    date: Optional[str] = typer.Option(None, "--date", help="tls-slope, tls-flat: survey date YYYY-MM-DD of the (first) campaign, written as the stations' LAS creation date (default with --grow: 2020-06-15; without: today); the second campaign is dated --grow years later"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
@@ -396,6 +400,28 @@ def simulate(
             opts = {"n_stations": stations, "spacing_m": spacing}
             if step is not None:
                 opts["angular_step_deg"] = step
+        if scenario not in ("tls-slope", "tls-flat"):
+            given = [n for n, v in (("--grow", grow), ("--mortality", mortality), ("--ingrowth", ingrowth),
+                                    ("--date", date)) if v is not None]
+            if given:
+                raise StemmapError(f"{', '.join(given)}: options of tls-slope and tls-flat, not of {scenario}")
+        if grow is None and (mortality is not None or ingrowth is not None):
+            raise StemmapError("--mortality and --ingrowth go with --grow YEARS (a second campaign years later)")
+        if grow is not None and not 0 < grow <= 50:
+            raise StemmapError(f"--grow {grow:g}: years between the campaigns must be > 0 and at most 50")
+        if mortality is not None and not 0 <= mortality <= 0.9:
+            raise StemmapError(f"--mortality {mortality:g}: a fraction within 0–0.9")
+        if ingrowth is not None and not 0 <= ingrowth <= 1:
+            raise StemmapError(f"--ingrowth {ingrowth:g}: a fraction within 0–1")
+        if date is not None:
+            import datetime
+            try:
+                opts["date"] = datetime.date.fromisoformat(date.strip()).isoformat()
+            except ValueError:
+                raise StemmapError(f"--date {date!r}: expected a date YYYY-MM-DD, e.g. 2020-06-15") from None
+        if grow is not None:
+            opts["grow_years"] = grow
+            opts.update({k: v for k, v in (("mortality", mortality), ("ingrowth", ingrowth)) if v is not None})
         if slope is not None:
             opts["slope_deg"] = slope
         from .io.atomic import OutputDir
@@ -408,6 +434,63 @@ def simulate(
             od.abort()
             raise
         _written(od.commit(), out_dir)
+    _run(body, log_json)
+
+
+@app.command()
+def georeference(
+    inventory_dir: Path = typer.Argument(..., help="an inventory output folder (stemmap inventory, or stemmap odometry --inventory for --bag)"),
+    stations_gnss: Optional[Path] = typer.Option(None, "--stations-gnss", help="CSV of the stations' GNSS positions: station (number, file name or stem of stations.csv) and lat,lon (WGS84 degrees; alt m optional, not used) or easting,northing (m, in --crs); ≥ 2 stations ≥ 2 m apart"),
+    bag: Optional[Path] = typer.Option(None, "--bag", help="a ROS 1 .bag or ROS 2 bag folder with sensor_msgs/NavSatFix (lat/lon degrees, stamps s on the clock of the folder's trajectory.tum); for the inventory of a mobile scan"),
+    topic: Optional[str] = typer.Option(None, "--topic", help="with --bag: the NavSatFix topic (default: found by message type)"),
+    centre: Optional[str] = typer.Option(None, "--centre", help="the plot centre E,N in --crs, m (with --bearing)"),
+    centre_latlon: Optional[str] = typer.Option(None, "--centre-latlon", help="the plot centre LAT,LON, WGS84 degrees (with --bearing; instead of --centre)"),
+    bearing: Optional[float] = typer.Option(None, "--bearing", help="with --centre/--centre-latlon: the grid bearing of the local +y axis, degrees clockwise from grid north"),
+    local_centre: str = typer.Option("0,0", "--local-centre", help="with --centre/--centre-latlon: the local point X,Y that sits on the centre, m (default 0,0)"),
+    crs: Optional[str] = typer.Option(None, "--crs", help="the projected CRS (metres) of the output and of easting/northing or --centre input, e.g. EPSG:32633 (default for lat/lon input: the WGS84 UTM zone of their mean)"),
+    force: bool = typer.Option(False, "--force", help="replace an existing georeference.json and trees_georef.* (the inventory's own files are never changed)"),
+    quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
+):
+    """Place an inventory in a projected CRS by a rigid 2D transform (station GNSS, NavSatFix of a bag, or centre + bearing): georeference.json, trees_georef.csv/.gpkg/.geojson."""
+    def body():
+        from . import georef
+
+        def pair(text, opt, what):
+            try:
+                a, b = (float(v) for v in text.split(","))
+            except ValueError:
+                raise StemmapError(f"{opt} {text!r}: expected {what}") from None
+            return a, b
+
+        sources = [n for n, v in (("--stations-gnss", stations_gnss), ("--bag", bag),
+                                  ("--centre", centre), ("--centre-latlon", centre_latlon)) if v is not None]
+        if len(sources) != 1:
+            raise StemmapError(("give one source of the georeference: " if not sources else
+                                f"{' and '.join(sources)}: give only one of ")
+                               + "--stations-gnss CSV, --bag BAG, or --centre E,N / --centre-latlon LAT,LON with --bearing DEG")
+        if topic is not None and bag is None:
+            raise StemmapError("--topic is an option of --bag")
+        if bearing is not None and centre is None and centre_latlon is None:
+            raise StemmapError("--bearing goes with --centre E,N or --centre-latlon LAT,LON")
+        if stations_gnss is not None:
+            geo = georef.from_station_fixes(stations_gnss, inventory_dir, crs=crs)
+        elif bag is not None:
+            geo = georef.from_navsatfix(bag, inventory_dir, topic=topic, crs=crs)
+        else:
+            if bearing is None:
+                raise StemmapError(f"{sources[0]} needs --bearing DEG (the grid bearing of the local +y axis)")
+            latlon = centre_latlon is not None
+            c = pair(centre_latlon, "--centre-latlon", "LAT,LON in degrees, e.g. 60.5,24.2") if latlon \
+                else pair(centre, "--centre", "E,N in metres, e.g. 385000,6710000")
+            lc = pair(local_centre, "--local-centre", "X,Y in metres, e.g. 0,0")
+            geo = georef.from_centre_bearing(c, bearing, crs, local_centre=lc, latlon=latlon)
+        written = georef.write_georeference(inventory_dir, geo, force=force)
+        rmse = "—" if geo.rmse_m is None else f"{geo.rmse_m:.3f} m"
+        out.print(f"{geo.crs if geo.crs.startswith('EPSG:') else 'CRS (WKT)'}, {geo.method}: {geo.n_fixes} fix(es), "
+                  f"RMSE {rmse}, local +y at bearing {geo.rotation_deg:.3f}°, "
+                  f"local 0,0 at E {geo.origin[0]:.3f} N {geo.origin[1]:.3f}", highlight=False)
+        _written(written, inventory_dir)
     _run(body, log_json)
 
 
@@ -448,6 +531,45 @@ def view(
             server.shutdown()
             out.print("stopped", highlight=False)
     _run(body)
+
+
+@app.command()
+def remeasure(
+    old: Path = typer.Argument(..., help="the earlier campaign: an inventory output folder (trees.csv, summary.json) or a trees table (our trees.csv, a field tally, any CSV with tree id, x, y and DBH)"),
+    new: Path = typer.Argument(..., help="the later campaign, in any frame (the same kinds as OLD)"),
+    out_dir: Path = OutOpt,
+    old_date: Optional[str] = typer.Option(None, "--old-date", help="date of the old campaign, YYYY-MM-DD (default: the survey date in its summary.json, from the scans' LAS headers)"),
+    new_date: Optional[str] = typer.Option(None, "--new-date", help="date of the new campaign, YYYY-MM-DD (default: from its summary.json)"),
+    old_plot: Optional[str] = typer.Option(None, "--old-plot", help="the plot to take from a multi-plot tally given as OLD (its 'plot' column)"),
+    new_plot: Optional[str] = typer.Option(None, "--new-plot", help="the plot to take from a multi-plot tally given as NEW"),
+    plot_radius: Optional[float] = typer.Option(None, "--plot-radius", min=1.0, max=1000.0, help="radius of the permanent plot, m: the figures refer to this circle (within both campaigns' areas); default: all the area both campaigns cover"),
+    plot_centre: Optional[str] = typer.Option(None, "--plot-centre", help="centre X,Y of the permanent plot in the OLD campaign's frame, m (default 0,0; with --plot-radius)"),
+    gate: Optional[float] = typer.Option(None, "--gate", min=0.05, max=5.0, help="largest distance between the two positions of one tree after the frames are linked, m (default: from the data, 3.7 σ of the matched trees' position differences, within 0.25–1.5 m; a taped tally needs more than a scan)"),
+    dbh_error: float = typer.Option(1.0, "--dbh-error", min=0.05, max=10.0, help="σ of one DBH measurement, cm: a DBH that shrinks by more than 2.5 × √2 × this is flagged"),
+    max_growth: float = typer.Option(1.5, "--max-growth", min=0.1, max=10.0, help="fastest plausible DBH growth, cm/year: bounds which pairs can be one tree and which new trees count as ingrowth"),
+    height_loss: float = typer.Option(3.0, "--height-loss", min=0.5, max=50.0, help="a height loss above this is flagged (a broken top), m"),
+    force: bool = ForceOpt,
+    quiet: bool = QuietOpt,
+    log_json: Optional[Path] = LogOpt,
+):
+    """Remeasure a plot: find the same trees in two campaigns (any frames), classify survivors, dead and ingrowth, and report growth: remeasure_trees.csv, remeasure.json, report.html."""
+    def body():
+        from .remeasure import Settings, run_remeasure
+        if plot_centre is not None and plot_radius is None:
+            raise StemmapError("--plot-centre needs --plot-radius (the permanent plot's circle)")
+        centre = _centre(plot_centre)
+        settings = Settings(gate_m=gate, dbh_error_cm=dbh_error, max_growth_cm_per_year=max_growth,
+                            height_loss_m=height_loss)
+        res = run_remeasure(old, new, out_dir, old_date=old_date, new_date=new_date, old_plot=old_plot,
+                            new_plot=new_plot, plot_centre=centre, plot_radius=plot_radius, settings=settings,
+                            force=force, quiet=quiet)
+        st = res.summary["stand"]
+        pai = st.get("pai_volume_m3_per_ha_per_year")
+        out.print(f"{res.years:.1f} years: {st['n_survivors']} survivors, {st['n_dead']} dead, {st['n_ingrowth']} "
+                  f"ingrowth; mean DBH increment {st['survivors']['mean_dbh_increment_cm_per_year']:.2f} cm/yr"
+                  + (f", PAI {pai:.1f} m³/ha/yr" if pai is not None else ""), highlight=False)
+        _written(res.written, out_dir)
+    _run(body, log_json)
 
 
 @app.command("config")

@@ -5,6 +5,7 @@ stored relative to ``offset``; ``xyz + offset`` are the file's coordinates.
 """
 from __future__ import annotations
 
+import datetime
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +18,7 @@ class Cloud:
     attrs: dict[str, np.ndarray] = field(default_factory=dict)
     crs: str | None = None  # WKT or "EPSG:xxxx"
     source: str = ""
+    date: "datetime.date | None" = None  # the survey date (LAS header creation date), when known
 
     def __post_init__(self):
         self.xyz = np.ascontiguousarray(self.xyz, dtype=np.float64).reshape(-1, 3)
@@ -36,12 +38,12 @@ class Cloud:
     def subset(self, mask_or_index) -> "Cloud":
         """A new cloud with the selected points (boolean mask or index array)."""
         return Cloud(self.xyz[mask_or_index], self.offset.copy(),
-                     {k: v[mask_or_index] for k, v in self.attrs.items()}, self.crs, self.source)
+                     {k: v[mask_or_index] for k, v in self.attrs.items()}, self.crs, self.source, self.date)
 
     def transformed(self, T: np.ndarray) -> "Cloud":
         """Apply a 4x4 rigid transform to the local coordinates (offset unchanged)."""
         xyz = self.xyz @ T[:3, :3].T + T[:3, 3]
-        return Cloud(xyz, self.offset.copy(), dict(self.attrs), self.crs, self.source)
+        return Cloud(xyz, self.offset.copy(), dict(self.attrs), self.crs, self.source, self.date)
 
     @staticmethod
     def concat(clouds: list["Cloud"]) -> "Cloud":
@@ -54,4 +56,5 @@ class Cloud:
             keys &= set(c.attrs)
         xyz = np.vstack([c.xyz + (c.offset - off) for c in clouds])
         attrs = {k: np.concatenate([c.attrs[k] for c in clouds]) for k in sorted(keys)}
-        return Cloud(xyz, off.copy(), attrs, clouds[0].crs, clouds[0].source)
+        dates = [c.date for c in clouds if c.date is not None]
+        return Cloud(xyz, off.copy(), attrs, clouds[0].crs, clouds[0].source, max(dates) if dates else None)

@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import InputError, StemmapError
 from .inventory import TREE_COLUMNS, Tree, parse_slice_column, read_trees_csv
-from .io.text import read_text
+from .io.text import read_table
 
 # Accepted column names (lower case) → canonical field; the first name found wins.
 _ALIASES = {
@@ -84,17 +84,10 @@ class TreeSet:
 # ---------------------------------------------------------------------------------------- read
 def _read_csv(path: Path) -> tuple[list[str], list[tuple[int, list[str]]], str]:
     """Header (lower case, stripped), (line number, row) pairs and delimiter of a CSV."""
-    text = read_text(path, "file not found", "cannot read as a text table")
-    numbered = [(k + 1, ln) for k, ln in enumerate(text.splitlines()) if ln.strip()]
-    if not numbered:
-        raise InputError(path, "empty file")
-    head = numbered[0][1]
-    delim = max(",;\t", key=head.count) if any(c in head for c in ",;\t") else ","
-    rows = list(csv.reader([ln for _, ln in numbered], delimiter=delim))
-    header = [h.strip().lower() for h in rows[0]]
-    if len(rows) < 2:
+    header, rows, delim = read_table(path)
+    if not rows:
         raise InputError(path, "no trees (the file has a header but no rows)")
-    return header, [(k, r) for (k, _), r in zip(numbered[1:], rows[1:])], delim
+    return header, rows, delim
 
 
 def _number(text: str, path: Path, line: int, col: str, delim: str, required: bool) -> float:
@@ -303,13 +296,14 @@ def pose_errors(poses: list[np.ndarray], truth: list[np.ndarray]) -> tuple[np.nd
 # ------------------------------------------------------------------------------- align, match
 def match_trees(det_xy: np.ndarray, ref_xy: np.ndarray, det_dbh: np.ndarray | None = None,
                 ref_dbh: np.ndarray | None = None, gate_m: float = 0.5,
-                dbh_weight_m_per_cm: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                dbh_weight_m_per_cm: float = 0.01, admissible=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step 3: one-to-one optimal matching of detections to reference trees within ``gate_m``.
 
-    Candidate pairs are those closer than the gate; each connected group of candidates is solved
-    by the Hungarian method on cost = distance + ``dbh_weight_m_per_cm`` · |ΔDBH| with non-pairs
-    priced above any full assignment, so the matching has the most pairs possible and, among
-    those, the least total cost. Returns (detection index, reference index, distance m).
+    Candidate pairs are those closer than the gate (and, with ``admissible(i, j) -> mask``,
+    allowed by it); each connected group of candidates is solved by the Hungarian method on
+    cost = distance + ``dbh_weight_m_per_cm`` · |ΔDBH| with non-pairs priced above any full
+    assignment, so the matching has the most pairs possible and, among those, the least total
+    cost. Returns (detection index, reference index, distance m).
     """
     from scipy.optimize import linear_sum_assignment
     from scipy.sparse import coo_matrix
@@ -324,6 +318,11 @@ def match_trees(det_xy: np.ndarray, ref_xy: np.ndarray, det_dbh: np.ndarray | No
     if len(cand) == 0:
         return empty
     i, j, d = cand["i"].astype(int), cand["j"].astype(int), cand["v"].astype(float)
+    if admissible is not None:
+        ok = np.asarray(admissible(i, j), bool)
+        i, j, d = i[ok], j[ok], d[ok]
+        if len(i) == 0:
+            return empty
     cost = d.copy()
     if det_dbh is not None and ref_dbh is not None and dbh_weight_m_per_cm > 0:
         cost += dbh_weight_m_per_cm * np.nan_to_num(np.abs(det_dbh[i] - ref_dbh[j]), nan=0.0)

@@ -210,6 +210,8 @@ def inventory(paths: list[Path], out: Path, cfg: Config, *, force: bool = False,
                 "diameter_classes": diameter_classes(trees, 5.0, area),
                 "inputs": [str(p) for p in paths], "offset": cloud.offset.tolist(),
                 "ground_slope_deg": ground.slope_deg(), "crs": cloud.crs, "area_method": area_method,
+                # the survey date: the inputs' latest LAS creation date (remeasure's default date)
+                "survey_date": cloud.date.isoformat() if cloud.date else None,
                 **({"trajectory": _trajectory_xy(traj, cloud.offset)} if traj is not None else {}),
                 "footprint_correction": footprint_summary(cfg.measure.divergence_mrad, cfg.measure.divergence_k,
                                                           cfg.measure.divergence_model, cloud.attrs.get("gps_time"),

@@ -1,6 +1,7 @@
 """LAS/LAZ 1.2–1.4 with laspy + lazrs, float64 coordinates relative to the header offset."""
 from __future__ import annotations
 
+import datetime
 from pathlib import Path
 
 import laspy
@@ -48,7 +49,8 @@ def read_las(path: str | Path) -> Cloud:
         crs = c.to_wkt() if c is not None else None
     except Exception:
         crs = None
-    return Cloud(xyz, offset, attrs, crs, str(path))
+    date = hdr.creation_date if isinstance(hdr.creation_date, datetime.date) else None
+    return Cloud(xyz, offset, attrs, crs, str(path), date)
 
 
 def _add_crs(hdr: laspy.LasHeader, crs: str) -> None:
@@ -80,7 +82,7 @@ def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
 
     Standard attributes (classification, intensity, gps_time, ...) go into their LAS fields,
     any other attribute becomes an extra dimension of its dtype. The CRS, when known, is
-    written as WKT in the header.
+    written as WKT in the header, the survey date (when known) as the creation date.
     """
     path = Path(path)
     n = len(cloud)
@@ -100,6 +102,8 @@ def write_las(path: str | Path, cloud: Cloud, *, scale: float = 0.0001) -> None:
         hdr.add_extra_dim(laspy.ExtraBytesParams(name=k, type=np.asarray(cloud.attrs[k]).dtype))
     if cloud.crs:
         _add_crs(hdr, cloud.crs)
+    if cloud.date is not None:
+        hdr.creation_date = cloud.date
     # the record at its final size (assigning N values to an empty LasData regrows it by copying)
     points = laspy.ScaleAwarePointRecord.zeros(n, header=hdr)
     shift = cloud.offset - hdr.offsets

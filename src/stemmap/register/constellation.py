@@ -233,8 +233,10 @@ def chance_false_alarms(ref: StemMap, cur: StemMap, T: np.ndarray, n_pairs: int,
 
 
 def match_constellations(ref: StemMap, cur: StemMap, cfg: RegisterConfig | None = None,
-                         rng: np.random.Generator | None = None, top: int = 20) -> Match:
-    """Steps 2a–2e: triangles, congruence, transform, pairing score, least squares.
+                         rng: np.random.Generator | None = None, top: int = 20,
+                         max_hypotheses: int | None = None) -> Match:
+    """Steps 2a–2e: triangles, congruence, transform, pairing score, least squares
+    (``max_hypotheses``: score at most this many distinct transforms, a random choice).
 
     Raises RegistrationError when no consistent match exists.
     """
@@ -258,6 +260,9 @@ def match_constellations(ref: StemMap, cur: StemMap, cfg: RegisterConfig | None 
     if n_hyp == 0:
         raise RegistrationError("no congruent triangles of stems between the stations")
     H = _dedupe(H, tol_p)
+    if max_hypotheses is not None and len(H) > max_hypotheses:
+        H = H[np.sort(rng.choice(len(H), max_hypotheses, replace=False))]
+        n_hyp = max_hypotheses
     counts, ssd = score_transforms(ref, cur, H, tol_p)
     order = np.lexsort((ssd, -counts))[:top]
     best = None

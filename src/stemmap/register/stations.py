@@ -395,7 +395,7 @@ def merge_stations(clouds: list[Cloud], reg: Registration) -> Cloud:
         attrs = {"point_source_id": np.full(len(c), k + 1, np.uint16)}
         if "intensity" in c.attrs:
             attrs["intensity"] = c.attrs["intensity"]
-        parts.append(Cloud(xyz, off.copy(), attrs, c.crs, c.source))
+        parts.append(Cloud(xyz, off.copy(), attrs, c.crs, c.source, c.date))
     merged = Cloud.concat(parts)
     merged.source = ",".join(c.source for c in clouds)
     return merged

@@ -379,13 +379,19 @@ def stem_map_figure(trees: list[Tree], stations: list[dict], evaluation=None, tr
             "x": om_xy[:, 0].tolist(), "y": om_xy[:, 1].tolist(), "hoverinfo": "text",
             "hovertext": [f"reference {r['ref_id']}<br>DBH {_f(r['dbh_ref_cm'])} cm (not found)" for r in om],
             "marker": {"symbol": "x-thin-open", "size": 12, "color": "#c62828", "line": {"width": 2}}})
-    layout = dict(_LAYOUT, margin={"l": 60, "r": 10, "t": 10, "b": 80},
-                  xaxis={"title": {"text": "x (m)"}, "range": xr, "zeroline": False, "constrain": "domain"},
-                  yaxis={"title": {"text": "y (m)"}, "range": yr, "scaleanchor": "x", "scaleratio": 1,
-                         "zeroline": False, "constrain": "domain"},
-                  legend={"orientation": "h", "y": -0.08, "yanchor": "top", "x": 0, "itemsizing": "constant"},
-                  hoverlabel={"align": "left"})
-    return {"data": data, "layout": layout}, height
+    return {"data": data, "layout": map_layout(xr, yr)}, height
+
+
+def map_layout(xr, yr, frame: str = "", **extra) -> dict:
+    """The layout of a map: equal aspect over the ranges, the legend below (``frame``: a name
+    for the axis titles, e.g. "old frame")."""
+    f = f", {frame}" if frame else ""
+    return dict(_LAYOUT, margin={"l": 60, "r": 10, "t": 10, "b": 80},
+                xaxis={"title": {"text": f"x{f} (m)"}, "range": xr, "zeroline": False, "constrain": "domain"},
+                yaxis={"title": {"text": f"y{f} (m)"}, "range": yr, "scaleanchor": "x", "scaleratio": 1,
+                       "zeroline": False, "constrain": "domain"},
+                legend={"orientation": "h", "y": -0.08, "yanchor": "top", "x": 0, "itemsizing": "constant"},
+                hoverlabel={"align": "left"}, **extra)
 
 
 def dbh_histogram_figure(classes: list[dict], reference_classes: list[dict] | None = None) -> dict:

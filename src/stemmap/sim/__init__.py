@@ -18,6 +18,18 @@
   arc_deg_bh), ``station_XX_truth.npz`` (per point: kind, obj, range_true, mixed),
   ``truth.json`` (summary).
 
+``date`` (``YYYY-MM-DD``) dates the stations (the LAS creation date, read back as ``Cloud.date``).
+
+The same stand scanned again years later (tls-slope, tls-flat): ``simulate(scenario, out,
+grow_years=10, mortality=0.2, ingrowth=0.1, date="2020-06-15")`` writes ``campaign_1/`` (exactly
+the plain simulation of the seed and options), ``campaign_2/`` (the stand ``grow_years`` later:
+trees grown, a share died (half lie as logs), ingrowth, new undergrowth; as many stations, placed
+afresh (``station_shift_m``, ±2 m) with new headings, its own output frame, dated ``date`` +
+``grow_years``), ``truth_growth.csv`` (tree_id, status survivor | dead | ingrowth, x_1, y_1, x_2,
+y_2 in each campaign's output frame, dbh, height and volume at both dates, in_plot, in_belt,
+broken_top) and ``truth_growth.json`` (counts, dates, ``T_2_to_1``: campaign-2 output-frame xy →
+campaign-1 output-frame xy, 3 × 3 homogeneous); see :mod:`.growth`.
+
 Scenarios: ``"tls-slope"`` (30°) and ``"tls-flat"`` (2°); ``"mls-loop"``: a handheld VLP-16 +
 IMU walked around a plot, written as a ROS 2 bag, a ROS 1 bag, a SLAM-quality map.laz and
 the truth (see :mod:`.mls`, options :class:`.mls.MLSOptions`, e.g. ``duration_s``,
@@ -48,16 +60,32 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import StemmapError
 from .scenarios import SCENARIOS, ScenarioOptions, run_tls
 from .truth import Truth, load_truth, shared_trees
 
 __all__ = ["simulate", "SCENARIOS", "ScenarioOptions", "load_truth", "Truth", "shared_trees"]
 
 
-def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
+def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, grow_years=None,
+             mortality=None, ingrowth=None, station_shift_m=None, **options) -> dict:
     """Simulate ``scenario`` into ``out_dir`` (deterministic from ``seed``); returns the summary
     with ``paths`` (stations or the log, truth files), points per station or sweep and the run
-    time. ``steps``: a ``progress.Steps`` that shows the progress."""
+    time. ``steps``: a ``progress.Steps`` that shows the progress. ``grow_years`` (TLS scenarios):
+    two campaigns that many years apart (``mortality``, ``ingrowth``: fractions of the trees;
+    ``station_shift_m``; see :func:`.growth.run_tls_growth`)."""
+    growth = {k: v for k, v in (("mortality", mortality), ("ingrowth", ingrowth),
+                                ("station_shift_m", station_shift_m)) if v is not None}
+    if grow_years is not None:
+        if scenario in SCENARIOS and SCENARIOS[scenario] is None:  # not a TLS scenario
+            raise StemmapError(f"grow_years (a second campaign years later) is an option of tls-slope and "
+                               f"tls-flat, not of {scenario}")
+        from .growth import DEFAULT_DATE, run_tls_growth
+        date = options.pop("date", None)
+        return run_tls_growth(scenario, out_dir, seed=seed, plot=plot, steps=steps, years=grow_years,
+                              date=DEFAULT_DATE if date is None else date, **growth, **options)
+    if growth:
+        raise StemmapError(f"{', '.join(sorted(growth))}: options of a growth simulation (give grow_years too)")
     if scenario == "atv-2d":
         from .atv import run_atv
         return run_atv(scenario, out_dir, seed=seed, plot=plot, steps=steps, **options)

@@ -9,11 +9,16 @@ moved clear of stems. ``tls-flat``: the same on ~2° ground.
 World frame: x runs up the slope (horizontal), z up, origin at the plot centre. Every station
 is written in its OWN levelled frame (origin at the scanner centre, z up, a random heading);
 the truth is expressed in station_01's frame (the output frame of a multi-station run).
+
+:func:`run_tls` = :func:`build_tls_world` (ground, stand, stations, headings; deterministic from
+the seed) + :func:`write_tls` (scan and write); :mod:`.growth` scans a grown world a second time.
+``date`` dates the stations (LAS creation date).
 """
 from __future__ import annotations
 
 import contextlib
 import csv
+import datetime
 import io
 import json
 import time
@@ -29,7 +34,7 @@ from ..io import write_cloud
 from ..io.atomic import atomic_path, write_text
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .stand import PLOT_RADIUS, Stand, build_stand
-from .terrain import make_terrain
+from .terrain import Terrain, make_terrain
 from .tls import Scan, TLSSensor, rot_z, scan
 
 SCENARIOS = {"tls-slope": 30.0, "tls-flat": 2.0,
@@ -69,6 +74,7 @@ class ScenarioOptions:
     deadwood_per_ha: float = 120.0
     station_clearance_m: float = 0.8       # saplings, shrubs and dead wood this close to a station are cleared, m
     write_point_truth: bool = True         # station_XX_truth.npz: kind, object, true range, mixed flag
+    date: str | None = None                # survey date YYYY-MM-DD, the stations' LAS creation date (None: today)
 
     def __post_init__(self):
         if self.n_stations < 1:
@@ -82,19 +88,37 @@ class ScenarioOptions:
             if xy.ndim != 2 or xy.shape[1] != 2:
                 raise StemmapError("station_xy must be a list of (x, y) pairs")
             self.n_stations = len(xy)
+        if self.date is not None:
+            self.date = parse_date(self.date).isoformat()
+
+
+def parse_date(value) -> datetime.date | None:
+    """A survey date from ``YYYY-MM-DD`` (or a ``datetime.date``); None stays None."""
+    if value is None or isinstance(value, datetime.date):
+        return value
+    try:
+        return datetime.date.fromisoformat(str(value).strip())
+    except ValueError:
+        raise StemmapError(f"date {value!r}: expected YYYY-MM-DD, e.g. 2020-06-15") from None
 
 
 def option_names() -> list[str]:
     return [f.name for f in fields(ScenarioOptions)]
 
 
-def place_stations(rng: np.random.Generator, opt: ScenarioOptions, stand: Stand) -> np.ndarray:
-    """Station positions (world xy): on the centre line, jittered, moved clear of stems."""
+def place_stations(rng: np.random.Generator, opt: ScenarioOptions, stand: Stand, shift_m: float = 0.0) -> np.ndarray:
+    """Station positions (world xy): on the centre line, jittered, moved clear of stems.
+    ``shift_m``: first shift each centre-line (or explicit) position by a random uniform
+    ±shift_m along and across the transect (a later campaign's stations)."""
     if opt.station_xy is not None:
         xy = np.asarray(opt.station_xy, float).copy()
+        if shift_m > 0:
+            xy += rng.uniform(-shift_m, shift_m, xy.shape)
     else:
         k = np.arange(opt.n_stations) - (opt.n_stations - 1) / 2
         xy = np.column_stack([k * opt.spacing_m, np.zeros(opt.n_stations)])
+        if shift_m > 0:
+            xy += rng.uniform(-shift_m, shift_m, xy.shape)
         xy += rng.normal(0, opt.station_jitter_m, xy.shape)
     stems = [(t.x, t.y, t.dbh_cm / 200 + 0.6) for t in stand.trees]
     for i in range(len(xy)):  # push each station out of the stems' clearance circles
@@ -172,64 +196,117 @@ def _no_step(name: str, total: int | None = 1):
     yield lambda n=1: None
 
 
+@dataclass
+class TLSWorld:
+    """A prepared TLS campaign: the world (terrain, stand), the station positions and headings,
+    and the generator of the scan noise; :func:`write_tls` scans it and writes the files."""
+    scenario: str
+    seed: int
+    opt: ScenarioOptions
+    slope: float
+    terrain: Terrain
+    stand: Stand
+    st_xy: np.ndarray          # station positions (world xy)
+    yaws: np.ndarray           # station headings, rad
+    r_scan: np.random.Generator
+    half: float                # half side of the terrain square, m
+    r_all: float               # radius of the vegetated disc (plot and surround), m
+
+
+def tls_sensor(opt: ScenarioOptions) -> TLSSensor:
+    return TLSSensor(angular_step_deg=opt.angular_step_deg, tilt_deg=opt.tilt_deg, max_range_m=opt.max_range_m,
+                     noise_m=opt.noise_m, divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays,
+                     mix_span_m=opt.mix_span_m, pole_height_m=opt.pole_height_m)
+
+
+def tls_options(scenario: str, options: dict) -> ScenarioOptions:
+    """Check the scenario and its options (one-line errors)."""
+    if scenario not in SCENARIOS or SCENARIOS[scenario] is None:
+        tls = [k for k, v in SCENARIOS.items() if v is not None]
+        if scenario not in SCENARIOS:
+            raise StemmapError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
+        raise StemmapError(f"{scenario} is not a TLS scenario (choose from {', '.join(tls)})")
+    check_options(options, option_names())
+    return ScenarioOptions(**options)
+
+
+def build_tls_world(scenario: str, seed: int, plot, opt: ScenarioOptions) -> TLSWorld:
+    """The world of a TLS scenario (deterministic from ``seed``): ground, stand, stations
+    (placed, cleared) and their headings."""
+    slope = SCENARIOS[scenario] if opt.slope_deg is None else float(opt.slope_deg)
+    r_ter, r_stand, r_st, r_yaw, r_scan = np.random.default_rng(seed).spawn(5)
+    # the world: ground, then the stand on it
+    if opt.station_xy is not None:
+        reach = float(np.max(np.hypot(*np.asarray(opt.station_xy, float).T))) + opt.max_range_m
+    else:
+        reach = (opt.n_stations - 1) / 2 * opt.spacing_m + 1.0 + opt.max_range_m
+    surround = reach + 3.0 if opt.surround else 0.0
+    half = max(reach, PLOT_RADIUS) + 5.0
+    terrain = make_terrain(r_ter, (-half, half, -half, half), slope, opt.undulation_m, opt.micro_m, opt.litter)
+    stand = build_stand(r_stand, terrain, plot, surround_m=surround, shrubs_per_ha=opt.shrubs_per_ha,
+                        saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
+                        max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
+                        branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
+    st_xy = place_stations(r_st, opt, stand)
+    stand = clear_stations(stand, st_xy, opt.station_clearance_m)
+    yaws = r_yaw.uniform(-np.pi, np.pi, len(st_xy))  # levelled stations, random headings
+    return TLSWorld(scenario, seed, opt, slope, terrain, stand, st_xy, yaws, r_scan, half,
+                    max(surround, PLOT_RADIUS))
+
+
 def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, **options) -> dict:
     """Simulate a multi-station TLS scenario and write the scans and the truth into ``out_dir``
     (``steps``: a ``progress.Steps`` showing the progress)."""
-    if scenario not in SCENARIOS:
-        raise StemmapError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
-    check_options(options, option_names())
-    opt = ScenarioOptions(**options)
-    slope = SCENARIOS[scenario] if opt.slope_deg is None else float(opt.slope_deg)
+    opt = tls_options(scenario, options)
     t_start = time.time()
+    step = steps.step if steps is not None else _no_step
+    with step("Building the stand"):
+        world = build_tls_world(scenario, seed, plot, opt)
+        scene = build_scene(world.stand, world.terrain)
+    return write_tls(out_dir, world, scene, steps=steps, t_start=t_start)
+
+
+def station_poses(world: TLSWorld, sensor: TLSSensor) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Scanner centres (world), station → world matrices and the world → output (station_01) matrix."""
+    origins = np.column_stack([world.st_xy, world.terrain.z_at(world.st_xy) + sensor.pole_height_m])
+    T_w = []
+    for o, y in zip(origins, world.yaws):
+        T = np.eye(4)
+        T[:3, :3] = rot_z(y)
+        T[:3, 3] = o
+        T_w.append(T)
+    return origins, T_w, np.linalg.inv(T_w[0])
+
+
+def write_tls(out_dir: str | Path, world: TLSWorld, scene=None, steps=None, t_start: float | None = None) -> dict:
+    """Scan a prepared world from its stations and write the station files and the truth into
+    ``out_dir`` (the scene is built from the world's stand when not given); returns the summary."""
+    t_start = time.time() if t_start is None else t_start
+    opt, stand, terrain, st_xy, slope, half = world.opt, world.stand, world.terrain, world.st_xy, world.slope, world.half
+    scenario, seed = world.scenario, world.seed
+    step = steps.step if steps is not None else _no_step
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if (out / "truth.json").exists():  # a previous simulation here: drop its surplus stations
         for f in list(out.glob("station_*.laz")) + list(out.glob("station_*_truth.npz")):
             if int(f.name[8:10]) > opt.n_stations:
                 f.unlink()
-    r_ter, r_stand, r_st, r_yaw, r_scan = np.random.default_rng(seed).spawn(5)
-
-    step = steps.step if steps is not None else _no_step
-    with step("Building the stand"):
-        # the world: ground, then the stand on it
-        if opt.station_xy is not None:
-            reach = float(np.max(np.hypot(*np.asarray(opt.station_xy, float).T))) + opt.max_range_m
-        else:
-            reach = (opt.n_stations - 1) / 2 * opt.spacing_m + 1.0 + opt.max_range_m
-        surround = reach + 3.0 if opt.surround else 0.0
-        half = max(reach, PLOT_RADIUS) + 5.0
-        terrain = make_terrain(r_ter, (-half, half, -half, half), slope, opt.undulation_m, opt.micro_m, opt.litter)
-        stand = build_stand(r_stand, terrain, plot, surround_m=surround, shrubs_per_ha=opt.shrubs_per_ha,
-                            saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
-                            max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
-                            branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
-        st_xy = place_stations(r_st, opt, stand)
-        stand = clear_stations(stand, st_xy, opt.station_clearance_m)
-        scene = build_scene(stand, terrain)
-        sensor = TLSSensor(angular_step_deg=opt.angular_step_deg, tilt_deg=opt.tilt_deg, max_range_m=opt.max_range_m,
-                           noise_m=opt.noise_m, divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays,
-                           mix_span_m=opt.mix_span_m, pole_height_m=opt.pole_height_m)
-
-        # the stations: pose in the world (levelled, random heading)
-        yaws = r_yaw.uniform(-np.pi, np.pi, len(st_xy))
-        origins = np.column_stack([st_xy, terrain.z_at(st_xy) + sensor.pole_height_m])
-        T_w = []
-        for o, y in zip(origins, yaws):
-            T = np.eye(4)
-            T[:3, :3] = rot_z(y)
-            T[:3, 3] = o
-            T_w.append(T)
-        T_out = np.linalg.inv(T_w[0])  # world -> output frame (station_01)
+    if scene is None:
+        with step("Building the scene"):
+            scene = build_scene(stand, terrain)
+    sensor = tls_sensor(opt)
+    origins, T_w, T_out = station_poses(world, sensor)
+    date = parse_date(opt.date)
 
     files, scans, n_points = [], [], []
-    rngs = r_scan.spawn(len(st_xy))
+    rngs = world.r_scan.spawn(len(st_xy))
     with step(f"Scanning {len(origins)} stations", total=len(origins)) as advance:
-        for i, (o, y) in enumerate(zip(origins, yaws)):  # loop over stations
+        for i, (o, y) in enumerate(zip(origins, world.yaws)):  # loop over stations
             s = scan(scene, o, y, sensor, rngs[i])
             name = f"station_{i + 1:02d}.laz"
             write_cloud(out / name, Cloud(s.xyz, np.zeros(3), {"intensity": s.intensity,
                                                                "gps_time": s.gps_time + 600.0 * i},
-                                          source=name))
+                                          source=name, date=date))
             if opt.write_point_truth:
                 with atomic_path(out / f"station_{i + 1:02d}_truth.npz") as tmp:
                     with open(tmp, "wb") as f:

@@ -62,6 +62,8 @@ class Stem:
     height_measured: bool = True
     branches: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # ax ay az bx by bz r
     stubs: int = 0            # how many of ``branches`` are dead stubs (the first rows)
+    taper_p: float = 0.7      # taper exponent p of r(s) (kept when the stem grows, see stem_taper)
+    swell: float = 0.2        # butt swell amplitude of r(s)
 
     @property
     def length(self) -> float:
@@ -172,28 +174,13 @@ def make_stem(rng: np.random.Generator, terrain: Terrain, tree_id: int, kind: st
         az = rng.uniform(0, 2 * np.pi)
     lr = np.radians(lean)
     u = np.array([np.sin(lr) * np.cos(az), np.sin(lr) * np.sin(az), np.cos(lr)])
-    # find the base so that the axis crosses (x, y) where it is 1.3 m above the smooth ground
-    xy = np.array([x, y])
-    zg = float(terrain.z_smooth_at(xy))
-    s_bh = BREAST_HEIGHT / u[2]
-    base = np.array([x, y, zg]) - s_bh * u
-    for _ in range(4):
-        base[2] = float(terrain.z_smooth_at(base[:2]))
-        s_bh = (zg + BREAST_HEIGHT - base[2]) / u[2]
-        base[:2] = xy - s_bh * u[:2]
+    zg, base, s_bh = axis_base(terrain, x, y, u)
     top_z = zg + height_m
     length = (top_z - base[2]) / u[2]
     r_bh = dbh_cm / 200.0
     p = rng.uniform(0.6, 0.8) if kind == "tree" else rng.uniform(0.8, 1.0)
     swell = rng.uniform(0.1, 0.3) if kind == "tree" else 0.05
-    s = _breakpoints(length, s_bh, fine=kind == "tree")
-
-    def shape(sv):
-        sv = np.maximum(sv, 0.0)
-        return np.clip((length - sv) / (length - s_bh), 0, None) ** p * (1 + swell * np.exp(-sv / 0.4))
-
-    r = r_bh * shape(s) / shape(np.array(s_bh))
-    r[-1] = 0.0
+    s, r = stem_taper(length, s_bh, r_bh, p, swell, fine=kind == "tree")
     q = rng.uniform(0.9, 1.0)
     a, b = _perp_basis(u)
     w = rng.uniform(0, np.pi)
@@ -211,7 +198,37 @@ def make_stem(rng: np.random.Generator, terrain: Terrain, tree_id: int, kind: st
         dens = rng.uniform(1.0, 2.0)
     return Stem(tree_id, kind, float(x), float(y), zg, float(dbh_cm), float(height_m), float(crown_base),
                 crown_r, float(dens), float(lean), u, base, e1, e2, float(q), float(bark_m), s, r,
-                float(s_bh))
+                float(s_bh), taper_p=float(p), swell=float(swell))
+
+
+def axis_base(terrain: Terrain, x: float, y: float, u: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Where a stem with axis ``u`` stands so that the axis crosses (x, y) at 1.3 m above the
+    smooth ground: returns (z of the smooth ground at (x, y), the base on the smooth ground,
+    the axis length s_bh from the base to breast height)."""
+    xy = np.array([x, y])
+    zg = float(terrain.z_smooth_at(xy))
+    s_bh = BREAST_HEIGHT / u[2]
+    base = np.array([x, y, zg]) - s_bh * u
+    for _ in range(4):
+        base[2] = float(terrain.z_smooth_at(base[:2]))
+        s_bh = (zg + BREAST_HEIGHT - base[2]) / u[2]
+        base[:2] = xy - s_bh * u[:2]
+    return zg, base, s_bh
+
+
+def stem_taper(length: float, s_bh: float, r_bh: float, p: float, swell: float,
+               fine: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The taper ``r(s) = r_bh ((L - s)/(L - s_bh))^p (1 + swell e^{-s/0.4}) / (… at s_bh)`` on the
+    axis breakpoints (``fine``: the denser spacing of trees); returns (s, r), r = 0 at the top."""
+    s = _breakpoints(length, s_bh, fine=fine)
+
+    def shape(sv):
+        sv = np.maximum(sv, 0.0)
+        return np.clip((length - sv) / (length - s_bh), 0, None) ** p * (1 + swell * np.exp(-sv / 0.4))
+
+    r = r_bh * shape(s) / shape(np.array(s_bh))
+    r[-1] = 0.0
+    return s, r
 
 
 def grow_branches(rng: np.random.Generator, stem: Stem) -> None:
@@ -357,19 +374,7 @@ def build_stand(rng: np.random.Generator, terrain: Terrain, plot: int | str | No
         st.in_plot = bool(np.hypot(*p) <= PLOT_RADIUS)
         saplings.append(st)
 
-    # shrubs: some within 0.3–1 m of stems, the rest scattered
-    shrubs = []
-    for t in trees:
-        if rng.random() < near_stem_shrub_fraction:
-            ang = rng.uniform(0, 2 * np.pi)
-            dist = t.dbh_cm / 200 + rng.uniform(0.3, 1.0)
-            shrubs.append(_shrub(rng, terrain, t.x + dist * np.cos(ang), t.y + dist * np.sin(ang), t.tree_id))
-    n_sh = rng.poisson(shrubs_per_ha * world_area / 1e4)
-    for p in np.column_stack([rng.uniform(-r_all, r_all, 4 * n_sh), rng.uniform(-r_all, r_all, 4 * n_sh)]):
-        if len(shrubs) >= n_sh + sum(s.near_tree is not None for s in shrubs):
-            break
-        if np.hypot(*p) <= r_all:
-            shrubs.append(_shrub(rng, terrain, p[0], p[1], None))
+    shrubs = draw_shrubs(rng, terrain, trees, r_all, shrubs_per_ha, near_stem_shrub_fraction)
 
     # dead wood: fallen branches and small logs lying on the ground
     n_dw = rng.poisson(deadwood_per_ha * world_area / 1e4)
@@ -380,6 +385,26 @@ def build_stand(rng: np.random.Generator, terrain: Terrain, plot: int | str | No
     a_xy, b_xy = c - half, c + half
     dead = np.column_stack([a_xy, terrain.z_at(a_xy) + rad * 0.8, b_xy, terrain.z_at(b_xy) + rad * 0.8, rad])
     return Stand(trees, saplings, shrubs, dead.reshape(-1, 7), plot_id, PLOT_RADIUS)
+
+
+def draw_shrubs(rng: np.random.Generator, terrain: Terrain, trees: list[Stem], r_all: float,
+                shrubs_per_ha: float, near_stem_shrub_fraction: float) -> list[Shrub]:
+    """Shrubs: some within 0.3–1 m of stems (a share ``near_stem_shrub_fraction`` of the
+    trees), the rest (``shrubs_per_ha``) scattered over the disc of radius ``r_all``."""
+    shrubs = []
+    for t in trees:
+        if rng.random() < near_stem_shrub_fraction:
+            ang = rng.uniform(0, 2 * np.pi)
+            dist = t.dbh_cm / 200 + rng.uniform(0.3, 1.0)
+            shrubs.append(_shrub(rng, terrain, t.x + dist * np.cos(ang), t.y + dist * np.sin(ang), t.tree_id))
+    world_area = np.pi * r_all ** 2
+    n_sh = rng.poisson(shrubs_per_ha * world_area / 1e4)
+    for p in np.column_stack([rng.uniform(-r_all, r_all, 4 * n_sh), rng.uniform(-r_all, r_all, 4 * n_sh)]):
+        if len(shrubs) >= n_sh + sum(s.near_tree is not None for s in shrubs):
+            break
+        if np.hypot(*p) <= r_all:
+            shrubs.append(_shrub(rng, terrain, p[0], p[1], None))
+    return shrubs
 
 
 def _shrub(rng, terrain: Terrain, x, y, near) -> Shrub:

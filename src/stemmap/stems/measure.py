@@ -308,8 +308,10 @@ def stem_volume(slices: list[StemSlice], dbh_r: float, height: float | None, cfg
 
     Below breast height the measured radii (butt swell; constant below the lowest slice);
     above it the taper ``r(h) = r_bh·((H − h)/(H − h_bh))^p`` through the measured DBH, with
-    ``p`` the median of the exponents that the radii measured every ``taper_step_m`` imply
-    (0.3 ≤ p ≤ 1.5; 0.7 without enough of them). Radii of horizontal tracking slices are
+    ``p`` the Theil–Sen slope of log r on log((H − h)/(H − h_bh)) over the radii measured every
+    ``taper_step_m`` from 1 m above breast height to halfway up the stem (higher up, branches
+    widen the sections), less their excess over the DBH's radius at breast height (≥ 3 of them
+    over ≥ 1.5 m; else the median of the exponents they imply; 0.3 ≤ p ≤ 1.5; 0.7 without any). Radii of horizontal tracking slices are
     corrected to perpendicular cuts for the lean."""
     if height is None or not np.isfinite(height) or height <= cfg.measure.breast_height_m:
         return None
@@ -322,8 +324,22 @@ def stem_volume(slices: list[StemSlice], dbh_r: float, height: float | None, cfg
     hk = np.array([np.median(Hs[bins == b]) for b in np.unique(bins)])
     rk = np.array([np.median(Rs[bins == b]) for b in np.unique(bins)])
     p = 0.7
-    use = (hk > hb + 1.0) & (hk < height - 0.5)
-    if use.sum() >= 2:
+    use = (hk > hb + 1.0) & (hk < hb + 0.5 * (height - hb)) & (rk > 0)
+    if use.sum() >= 3 and np.ptp(hk[use]) >= 1.5:
+        # the exponent is the slope of log r on log((H − h)/(H − h_bh)), a robust line with
+        # its own intercept: an error of the DBH (or a swell at breast height) shifts the
+        # line, not its slope (ratios to the DBH just above breast height would turn a 1 %
+        # DBH error into 0.1 of p, and p into ±7 % of volume)
+        # the slices' radii carry an excess over the DBH's radius (the footprint's fringe,
+        # bark ridges; the DBH step corrects its own): taken off before the logarithm, as it
+        # is additive, not proportional
+        near = np.abs(hk - hb) <= 0.35
+        excess = float(np.median(rk[near]) - dbh_r) if near.any() else 0.0
+        rr = rk[use] - max(excess, 0.0)
+        ok = rr > 0.2 * dbh_r
+        base = np.log((height - hk[use][ok]) / (height - hb))
+        p = float(np.clip(_theil_sen(base, np.log(rr[ok]))[1], 0.3, 1.5)) if ok.sum() >= 3 else p
+    elif use.sum() >= 1:
         base = (height - hk[use]) / (height - hb)
         p_i = np.log(np.clip(rk[use] / dbh_r, 1e-3, None)) / np.log(base)
         p = float(np.clip(np.median(p_i), 0.3, 1.5))

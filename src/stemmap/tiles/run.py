@@ -256,6 +256,7 @@ def _summary(paths, survey: Survey, trees, state, cfg: Config, info: dict, steps
     return {"version": __version__, "n_trees": len(trees), "plot": plot_figures(trees, area),
             "diameter_classes": diameter_classes(trees, 5.0, area), "inputs": [str(p) for p in paths],
             "offset": survey.offset.tolist(), "ground_slope_deg": state["ground"].slope_deg(), "crs": survey.crs,
+            "survey_date": max((f.date for f in survey.files if f.date), default=None),
             "area_method": "convex hull of the stems widened by half the stem spacing", "tiles": info,
             "run": run_info(paths, cfg, steps, t0)}
 

@@ -42,6 +42,7 @@ class InputFile:
     copc: bool
     size: int
     mtime_ns: int
+    date: str | None = None  # the header's creation date (ISO), the survey date when set
 
     def fingerprint(self) -> dict:
         """What identifies the file's content for a resumed run."""
@@ -109,7 +110,8 @@ def _header(path: Path) -> InputFile:
             dims = tuple(h.point_format.dimension_names)
             info = InputFile(str(path), int(h.point_count), np.asarray(h.offsets, float), np.asarray(h.scales, float),
                              np.asarray(h.mins, float), np.asarray(h.maxs, float), dims, crs, copc,
-                             os.path.getsize(path), os.stat(path).st_mtime_ns)
+                             os.path.getsize(path), os.stat(path).st_mtime_ns,
+                             h.creation_date.isoformat() if h.creation_date else None)
     except InputError:
         raise
     except Exception as exc:
