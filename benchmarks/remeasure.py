@@ -199,6 +199,13 @@ def main() -> None:
                              "remeasure": round(t_rm, 2)}}
             results.append(r)
             print(json.dumps(r), flush=True)
+            # the same without the plot circle: all the area both campaigns cover (more dead and
+            # ingrowth trees, the far ones seen from few stations)
+            rmc = a.work / f"rmc_s{seed}_y{years:g}"
+            run(STEMMAP + ["remeasure", str(inv[0]), str(inv[1]), "-o", str(rmc), "--force", "-q"])
+            rc = {"seed": seed, "case": "scan-scan covered area", **score(sim, inv[0], inv[1], rmc)}
+            results.append(rc)
+            print(json.dumps(rc), flush=True)
             # the tally case: old = a taped tally of campaign 1, new = the scan of campaign 2
             tally = a.work / f"tally_s{seed}.csv"
             make_tally(sim / "campaign_1", tally, np.random.default_rng(seed), a.tally_sigma)
@@ -250,6 +257,14 @@ def write_results(a, results: list[dict]) -> None:
                      f"{r['ingrowth_correct']}/{r['ingrowth_detected']} | {r['ddbh_rmse_cm']:.2f} ({r['ddbh_bias_cm']:+.2f}) | "
                      f"{r['pai_m3_ha_yr']:.2f} ({r['pai_true_m3_ha_yr']:.2f}) | {r['pai_error_pct']:+.1f} % | "
                      f"{r['net_m3_ha_yr']:.2f} ({r['net_true_m3_ha_yr']:.2f}) |")
+    lines += ["", "The same pairs on all the area both campaigns cover (no plot circle):", "",
+              "| seed | years | area m² | survivors correct | wrong | dead ok | ingrowth ok | ΔDBH RMSE cm | PAI error |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        if r["case"] == "scan-scan covered area":
+            lines.append(f"| {r['seed']} | {r['years']:g} | {r['area_m2']:.0f} | {r['survivors_correct']}/{r['survivors_detected_both']} "
+                         f"| {r['wrong_matches']} | {r['dead_correct']}/{r['dead_detected']} | {r['ingrowth_correct']}/{r['ingrowth_detected']} "
+                         f"| {r['ddbh_rmse_cm']:.2f} | {r['pai_error_pct']:+.1f} % |")
     lines += ["", "Tally (old, positions σ = %.2f m per axis, DBH σ 0.5 cm, own frame) against the new scan:" % a.tally_sigma, "",
               "| seed | years | survivors correct | wrong | gate m | RMS distance m |", "|---|---|---|---|---|---|"]
     for r in results:
