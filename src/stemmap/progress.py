@@ -10,6 +10,12 @@ from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeEl
 from . import logs
 
 
+@contextlib.contextmanager
+def no_step(name: str, total: int | None = 1):
+    """A step that shows nothing (``Steps.step``'s stand-in for callers without a display)."""
+    yield lambda n=1: None
+
+
 class Steps:
     """Named pipeline steps with a live spinner/bar on stderr and their wall times."""
 

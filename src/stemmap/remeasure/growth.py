@@ -45,14 +45,14 @@ def dbh_changes(old: TreeSet, new: TreeSet, pairs: np.ndarray, paired: np.ndarra
 
 
 def tree_rows(old: TreeSet, new: TreeSet, corr: Correspondence, s_old, s_new, in_old, in_new,
-              years: float, settings: Settings, paired: np.ndarray | None = None) -> list[dict]:
-    """Step 3a: the per-tree table (x, y in the old frame; new trees mapped into it; the
+              years: float, settings: Settings, ddbh: np.ndarray, how: list[str]) -> list[dict]:
+    """Step 3a: the per-tree table (x, y in the old frame; new trees mapped into it; ``ddbh``,
+    ``how``: each survivor's ΔDBH and its source, :func:`dbh_changes`; the
     volumes as measured, their change with one taper and the survivor's ΔDBH, :func:`same_taper`)."""
     p_new = apply(corr.T, new.xy)
     err = 2.5 * math.sqrt(2.0) * settings.dbh_error_cm
     rows = []
     dist = dict(zip(map(int, corr.pairs[:, 0]), corr.distance_m))
-    ddbh, how = dbh_changes(old, new, corr.pairs, paired)
     sv_old, sv_new = same_taper(old, new, corr.pairs, old.volume_m3, new.volume_m3,
                                 *survivor_sizes(old, new, corr.pairs, ddbh))
     for k, (io, jn) in enumerate(corr.pairs):
@@ -159,12 +159,13 @@ def same_taper(old: TreeSet, new: TreeSet, pairs: np.ndarray, v_old, v_new, d_ol
 
 
 def stand_change(old: TreeSet, new: TreeSet, corr: Correspondence, s_old, s_new, in_old, in_new,
-                 area_m2: float, years: float, volumes: bool, paired: np.ndarray | None = None) -> dict:
-    """Step 3b: per-campaign figures on the common area and the components of change."""
+                 area_m2: float, years: float, volumes: bool, ddbh: np.ndarray) -> dict:
+    """Step 3b: per-campaign figures on the common area and the components of change
+    (``ddbh``: each survivor's ΔDBH, :func:`dbh_changes`)."""
     ha = area_m2 / 1e4
     v_old, f_old = fill_volumes(old) if volumes else (np.full(len(old), np.nan), 0)
     v_new, f_new = fill_volumes(new) if volumes else (np.full(len(new), np.nan), 0)
-    d_old, d_new = survivor_sizes(old, new, corr.pairs, dbh_changes(old, new, corr.pairs, paired)[0])
+    d_old, d_new = survivor_sizes(old, new, corr.pairs, ddbh)
     if volumes:
         v_old, v_new = same_taper(old, new, corr.pairs, v_old, v_new, d_old, d_new)
     surv = corr.pairs[in_old[corr.pairs[:, 0]]]  # survivors standing in the area (old position)
@@ -198,7 +199,7 @@ def stand_change(old: TreeSet, new: TreeSet, corr: Correspondence, s_old, s_new,
     }
     if volumes:
         out["pai_volume_m3_per_ha_per_year"] = out["volume_m3_per_ha_per_year"]["gross_growth"]
-    d = dbh_changes(old, new, corr.pairs, paired)[0][in_old[corr.pairs[:, 0]]]
+    d = ddbh[in_old[corr.pairs[:, 0]]]
     h = new.height_m[surv[:, 1]] - old.height_m[surv[:, 0]]
     out["survivors"] = {"mean_dbh_increment_cm_per_year": float(np.mean(d)) / years if len(d) else None,
                         "median_dbh_increment_cm_per_year": float(np.median(d)) / years if len(d) else None,

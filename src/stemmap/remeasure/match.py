@@ -90,8 +90,8 @@ def constellation_transform(old: TreeSet, new: TreeSet, seed: int = 0):
 
 
 def find_correspondence(old: TreeSet, new: TreeSet, settings: Settings, start: np.ndarray | None = None,
-                        seed: int = 0) -> Correspondence:
-    """Steps 2a–2c."""
+                        years: float | None = None, seed: int = 0) -> Correspondence:
+    """Steps 2a–2c (``years``: the period, which bounds the DBH growth a pair may show)."""
     if len(old) < 3 or len(new) < 3:
         raise StemmapError(f"too few trees to find the plot again ({len(old)} old, {len(new)} new; need 3)")
     T, method, fa = None, "constellations", None
@@ -119,6 +119,7 @@ def find_correspondence(old: TreeSet, new: TreeSet, settings: Settings, start: n
     if len(pairs) >= 3:
         from ..geometry.rigid import kabsch
         T = kabsch(new.xy[pairs[:, 1]], old.xy[pairs[:, 0]])
+    pairs, dist = match_one_to_one(old, new, T, gate, settings, years)
     return Correspondence(T, pairs, dist, gate, method, int(n_anchor), float(rmse), fa)
 
 
@@ -189,16 +190,19 @@ def circle(centre, radius: float, n: int = 180) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------- status
-def classify(old: TreeSet, new: TreeSet, corr: Correspondence, region: list[np.ndarray], years: float,
+def in_region(xy: np.ndarray, region: list[np.ndarray]) -> np.ndarray:
+    """Mask of the points inside every polygon of ``region`` (the common area)."""
+    return np.all([inside(p, xy) for p in region], axis=0)
+
+
+def classify(new: TreeSet, corr: Correspondence, in_old: np.ndarray, in_new: np.ndarray, years: float,
              min_dbh_cm: float, settings: Settings) -> tuple[np.ndarray, np.ndarray]:
-    """Step 2d: status of every old tree and every new tree (arrays of strings)."""
-    s_old = np.full(len(old), "outside", object)
+    """Step 2d: status of every old tree and every new tree (arrays of strings); ``in_old``,
+    ``in_new``: which trees stand in the common area."""
+    s_old = np.full(len(in_old), "outside", object)
     s_new = np.full(len(new), "outside", object)
     s_old[corr.pairs[:, 0]] = "survivor"
     s_new[corr.pairs[:, 1]] = "survivor"
-    in_old = np.all([inside(p, old.xy) for p in region], axis=0)
-    p_new = apply(corr.T, new.xy)
-    in_new = np.all([inside(p, p_new) for p in region], axis=0)
     s_old[(s_old == "outside") & in_old] = "dead"
     free = (s_new == "outside") & in_new
     cap = min_dbh_cm + settings.max_growth_cm_per_year * years + 2.0 * settings.dbh_error_cm

@@ -21,11 +21,11 @@ import numpy as np
 from ..errors import StemmapError
 from ..geometry.rigid import apply
 from ..io.atomic import OutputDir, write_text
-from ..progress import Steps
+from ..progress import Steps, no_step
 from .campaign import Campaign, read_campaign
-from .growth import TREE_COLUMNS, stand_change, tree_rows
+from .growth import TREE_COLUMNS, dbh_changes, stand_change, tree_rows
 from .sections import paired_dbh_change
-from .match import Settings, circle, classify, covered_region, find_correspondence, inside, match_one_to_one, region_area_m2
+from .match import Settings, circle, classify, covered_region, find_correspondence, in_region, region_area_m2
 
 
 @dataclass
@@ -62,10 +62,9 @@ def remeasure(old: Campaign, new: Campaign, settings: Settings | None = None, pl
     o = old.trees.subset(np.flatnonzero(np.nan_to_num(old.trees.dbh_cm, nan=0.0) >= threshold))
     n = new.trees.subset(np.flatnonzero(np.nan_to_num(new.trees.dbh_cm, nan=0.0) >= threshold))
     start = georef_start(old, new)
-    step = steps.step if steps is not None else None
-    with (step("Finding the trees again") if step else _null()):
-        corr = find_correspondence(o, n, settings, start=start)
-        corr.pairs, corr.distance_m = match_one_to_one(o, n, corr.T, corr.gate_m, settings, years)
+    step = steps.step if steps is not None else no_step
+    with step("Finding the trees again"):
+        corr = find_correspondence(o, n, settings, start=start, years=years)
     if len(corr.pairs) < 3:
         raise StemmapError("the two campaigns share fewer than 3 trees: not the same plot, or no overlap")
     region = [covered_region(o.xy), covered_region(apply(corr.T, n.xy))]
@@ -75,18 +74,18 @@ def remeasure(old: Campaign, new: Campaign, settings: Settings | None = None, pl
     area = region_area_m2(region)
     if area <= 0:
         raise StemmapError("the campaigns' areas do not overlap (or the plot circle lies outside them)")
-    s_old, s_new = classify(o, n, corr, region, years, threshold, settings)
-    in_old = np.all([inside(p, o.xy) for p in region], axis=0)
-    in_new = np.all([inside(p, apply(corr.T, n.xy)) for p in region], axis=0)
+    in_old, in_new = in_region(o.xy, region), in_region(apply(corr.T, n.xy), region)
+    s_old, s_new = classify(n, corr, in_old, in_new, years, threshold, settings)
     paired = None
     if old.kind == "inventory" and new.kind == "inventory":
-        with (step("Fitting the survivors' stems in both clouds") if step else _null()):
+        with step("Fitting the survivors' stems in both clouds"):
             i, j = corr.pairs[:, 0], corr.pairs[:, 1]
             paired = paired_dbh_change(old.source, new.source, [o.ids[k] for k in i], [n.ids[k] for k in j],
                                        corr.T, o.dbh_cm[i], n.dbh_cm[j], o.xy[i])
     volumes = old.has_volume and new.has_volume
-    stand = stand_change(o, n, corr, s_old, s_new, in_old, in_new, area, years, volumes, paired)
-    rows = tree_rows(o, n, corr, s_old, s_new, in_old, in_new, years, settings, paired)
+    ddbh, how = dbh_changes(o, n, corr.pairs, paired)
+    stand = stand_change(o, n, corr, s_old, s_new, in_old, in_new, area, years, volumes, ddbh)
+    rows = tree_rows(o, n, corr, s_old, s_new, in_old, in_new, years, settings, ddbh, how)
     summary = {
         "old": _campaign_info(old), "new": _campaign_info(new), "years": years,
         "min_dbh_cm": threshold, "transform": corr.to_dict(),
@@ -125,14 +124,6 @@ def _warnings(old: Campaign, new: Campaign, volumes: bool, stand: dict) -> list[
         w.append(f"{stand['n_missed']} new tree(s) are too large to be ingrowth and were not in the old campaign "
                  "(missed then, or outside its view): status 'missed', counted in the new figures only")
     return w
-
-
-class _null:
-    def __enter__(self):
-        return lambda n=1: None
-
-    def __exit__(self, *a):
-        return False
 
 
 def trees_csv(rows: list[dict]) -> str:

@@ -74,10 +74,11 @@ from scipy.spatial.transform import Rotation
 from ..errors import StemmapError
 from ..io.atomic import atomic_path, write_text
 from ..io.log2d import FORMATS, OUT_NAMES, LogWriter2D, Scan
+from ..progress import no_step
 from .gnss import DGPSModel, make_fixes, simulate_dgps, wgs84_to_utm
 from .laser2d import (BOULDER, KIND_NAMES, SAPLING, SHRUB, STUMP, TRUNK, LaserSensor, Obstacles, cast_scan,
                       sub_ray_directions)
-from .scenarios import _csv, _no_step, check_options
+from .scenarios import _csv, check_options
 from .stand import BREAST_HEIGHT, TALLY, fit_height_curve, naslund, read_tally
 
 CLOCK_START = 1_700_000_000.0   # s, log time of the drive's start
@@ -589,7 +590,7 @@ def run_atv(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     t_start = time.time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
     r_ground, r_road, r_stand, r_drive, r_imu, r_gnss, r_fix, r_scan = np.random.default_rng(seed).spawn(8)
     E0, N0 = world_origin()
 

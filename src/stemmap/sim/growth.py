@@ -36,8 +36,9 @@ import numpy as np
 
 from ..errors import StemmapError
 from ..io.atomic import write_text
+from ..progress import no_step
 from .raycast import build_scene
-from .scenarios import (_csv, _no_step, build_tls_world, clear_stations, parse_date, place_stations,
+from .scenarios import (_csv, build_tls_world, clear_stations, parse_date, place_stations,
                         station_poses, tls_options, tls_sensor, write_tls)
 from .stand import (PLOT_RADIUS, Stand, Stem, axis_base, draw_shrubs, fit_height_curve, grow_branches,
                     hardcore_positions, make_stem, naslund, stem_taper)
@@ -251,7 +252,7 @@ def run_tls_growth(scenario: str, out_dir: str | Path, seed: int = 0, plot=None,
     opt2 = replace(opt1, date=d2.isoformat())
     t_start = time.time()
     out = Path(out_dir)
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
 
     with step("Building the stand"):
         w1 = build_tls_world(scenario, seed, plot, opt1)

@@ -94,10 +94,11 @@ from ..io.atomic import atomic_path, write_text
 from ..io.las import _add_crs
 from ..io.tum import write_tum
 from ..parallel import cpu_count
+from ..progress import no_step
 from .atv import _tile_trees
 from .mls import CLOCK_START, Walk, drift_model, gait
 from .raycast import BRANCH, FOLIAGE, GROUND, KIND_NAMES, NONE, STEM, Hits, _entry_root, build_scene
-from .scenarios import _csv, _no_step, check_options, clear_stations
+from .scenarios import _csv, check_options, clear_stations
 from .stand import Stand, _shrub, grow_branches, hardcore_positions, make_stem, read_tally
 from .terrain import make_terrain
 from .tls import REFLECTANCE, edge_beams, footprint_rays, mix_returns
@@ -865,7 +866,7 @@ def run_hectare(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, st
     for f in out.glob("map*.laz"):  # a previous simulation's maps
         f.unlink()
     r_ter, r_stand, r_path, r_walk, r_drift, r_slope, r_site = np.random.default_rng(seed).spawn(7)
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
     S = opt.size_m
 
     with step("Building the stand and the walk"):

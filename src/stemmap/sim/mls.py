@@ -62,10 +62,11 @@ from ..io import write_cloud
 from ..io.atomic import atomic_path, write_text
 from ..io.tum import write_tum
 from ..parallel import cpu_count
+from ..progress import no_step
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .pcap_out import PcapWriter
 from .rosbag_out import LogWriter
-from .scenarios import _csv, _no_step, check_options, clear_stations, write_truth_trees
+from .scenarios import _csv, check_options, clear_stations, write_truth_trees
 from .stand import build_stand
 from .terrain import make_terrain
 from .velodyne import VLP16, SceneIndex, firing_pattern, sweep
@@ -347,7 +348,7 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     r_ter, r_stand, r_path, r_walk, r_scan, r_imu, r_drift, r_slope = np.random.default_rng(seed).spawn(8)
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
     sensor = VLP16(azimuth_step_deg=opt.azimuth_step_deg, max_range_m=opt.max_range_m, noise_m=opt.noise_m,
                    divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays, block_deg=opt.block_deg)
 

@@ -16,7 +16,6 @@ the seed) + :func:`write_tls` (scan and write); :mod:`.growth` scans a grown wor
 """
 from __future__ import annotations
 
-import contextlib
 import csv
 import datetime
 import io
@@ -32,6 +31,7 @@ from ..errors import StemmapError
 from ..geometry.rigid import roll_pitch_deg, yaw_deg
 from ..io import write_cloud
 from ..io.atomic import atomic_path, write_text
+from ..progress import no_step
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .stand import PLOT_RADIUS, Stand, build_stand
 from .terrain import Terrain, make_terrain
@@ -191,11 +191,6 @@ def write_truth_trees(out: Path, stand, R: np.ndarray, t: np.ndarray, top_visibl
         ["sapling_id", "x", "y", "z_ground", "dbh_cm", "height_m", "lean_deg", "in_plot"], saps))
 
 
-@contextlib.contextmanager
-def _no_step(name: str, total: int | None = 1):
-    yield lambda n=1: None
-
-
 @dataclass
 class TLSWorld:
     """A prepared TLS campaign: the world (terrain, stand), the station positions and headings,
@@ -259,7 +254,7 @@ def run_tls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     (``steps``: a ``progress.Steps`` showing the progress)."""
     opt = tls_options(scenario, options)
     t_start = time.time()
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
     with step("Building the stand"):
         world = build_tls_world(scenario, seed, plot, opt)
         scene = build_scene(world.stand, world.terrain)
@@ -284,7 +279,7 @@ def write_tls(out_dir: str | Path, world: TLSWorld, scene=None, steps=None, t_st
     t_start = time.time() if t_start is None else t_start
     opt, stand, terrain, st_xy, slope, half = world.opt, world.stand, world.terrain, world.st_xy, world.slope, world.half
     scenario, seed = world.scenario, world.seed
-    step = steps.step if steps is not None else _no_step
+    step = steps.step if steps is not None else no_step
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if (out / "truth.json").exists():  # a previous simulation here: drop its surplus stations
