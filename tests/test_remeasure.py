@@ -120,7 +120,10 @@ def test_remeasure_finds_every_survivor_in_another_frame(tmp_path):
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
     assert names == ["remeasure.json", "remeasure_trees.csv", "report.html"]
     html = (tmp_path / "out" / "report.html").read_text()
-    assert 'id="fig-matched"' in html and "Components of change" in html and "survivor" in html
+    assert 'id="fig-matched"' in html and "Components of change" in html
+    assert "{" not in html.split('id="trees"')[1].split("</section>")[0]  # no unformatted template text
+    assert html.count('<tr class="survivor">') == len(got) and html.count('<tr class="dead">') == sum(
+        r["status"] == "dead" for r in res.rows)
 
 
 def test_stand_change_components_add_up(tmp_path):

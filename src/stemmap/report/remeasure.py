@@ -142,7 +142,8 @@ def render_remeasure_report(rows: list[dict], summary: dict, title: str | None =
         f'<section id="trees"><h2>Trees</h2><p class="note">{len(flagged)} tree(s) with an implausible change '
         '(dbh_shrank: DBH smaller beyond the measurement error; height_loss: a broken top?; dbh_growth_too_fast). '
         'ΔDBH from "paired sections": both campaigns\' stem points fitted together around one axis (far less '
-        'noisy than the difference of two DBHs); "DBH difference": where that fit was not possible.</p>{_table(TREE_TABLE, rows, row_class=lambda r: r["status"])}</section>',
+        'noisy than the difference of two DBHs); "DBH difference": where that fit was not possible.</p>'
+        f'{_table(TREE_TABLE, rows, row_class=lambda r: r["status"])}</section>',
         f'<section id="run"><h2>How the campaigns were linked</h2>{link}</section>',
         f"</main><script>{JS}</script></body></html>", ""]
     return "\n".join(parts)
