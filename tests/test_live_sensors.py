@@ -286,3 +286,22 @@ def test_ctrl_c_while_waiting_ends_the_stream_cleanly():
         live._queue.get = interrupted
         assert list(events) == []  # ends, no exception; the sensor is closed
         assert live.laser.link.closed
+
+
+def test_device_clock_stamps_a_read_of_several_scans_in_order():
+    """Telegrams that arrive in one read share the host time; the later were delayed less. The
+    offset is taken from all of them before any is stamped, so the scans keep the device's
+    spacing (stamped one by one, the first two of a read came out at the same time)."""
+    from types import SimpleNamespace
+
+    from stemmap.io.sick import DeviceClock
+
+    def tel(tx_us):
+        return SimpleNamespace(time_transmission_us=tx_us, time_startup_us=tx_us - 10_000)
+
+    clock = DeviceClock()
+    first = clock.stamp_all([tel(1_000_000), tel(1_040_000), tel(1_080_000)], t_host=500.0)
+    assert np.diff(first) == pytest.approx([0.04, 0.04], abs=1e-9)
+    assert first[-1] == pytest.approx(500.0 - 0.01)  # the last one: the least delay, its sweep before
+    later = clock.stamp_all([tel(1_120_000)], t_host=500.05)  # delayed 10 ms more: the offset stays
+    assert later[0] - first[-1] == pytest.approx(0.04, abs=1e-5)  # (+ its 100 ppm drift allowance)

@@ -227,20 +227,29 @@ class DeviceClock:
         self.tx_s = 0.0         # unwrapped transmission time, s
         self.last_host = None
 
-    def stamp(self, tel: ScanTelegram, t_host: float) -> float:
-        if self.last_tx is None:
-            self.tx_s = tel.time_transmission_us * 1e-6
-        else:
-            self.tx_s += ((tel.time_transmission_us - self.last_tx) % WRAP) * 1e-6
-        self.last_tx = tel.time_transmission_us
-        measured = t_host - self.tx_s
+    def stamp_all(self, tels: list[ScanTelegram], t_host: float) -> list[float]:
+        """The host times of the telegrams received together at ``t_host`` (one read): the offset
+        is updated with all of them before any is stamped, since the later ones were delayed
+        less (stamped one by one, the first would take a larger offset and the scans' times
+        could tie or run backwards)."""
+        if not tels:
+            return []
+        tx = []
+        for tel in tels:
+            if self.last_tx is None:
+                self.tx_s = tel.time_transmission_us * 1e-6
+            else:
+                self.tx_s += ((tel.time_transmission_us - self.last_tx) % WRAP) * 1e-6
+            self.last_tx = tel.time_transmission_us
+            tx.append(self.tx_s)
+        measured = t_host - max(tx)
         if self.offset is None:
             self.offset = measured
         else:
             self.offset = min(self.offset + self.DRIFT * (t_host - self.last_host), measured)
         self.last_host = t_host
-        sweep = ((tel.time_transmission_us - tel.time_startup_us) % WRAP) * 1e-6
-        return self.tx_s - sweep + self.offset
+        return [t - ((tel.time_transmission_us - tel.time_startup_us) % WRAP) * 1e-6 + self.offset
+                for t, tel in zip(tx, tels)]
 
 
 class SickLaser:
@@ -288,17 +297,14 @@ class SickLaser:
                 continue
             t_host = time.time()
             dropped = framer.dropped
+            tels = []  # the scans of this read, stamped together
             for body in framer.feed(data):
                 kind = body[:3]
                 if kind in ("sSN", "sRA") and body[4:15] == "LMDscandata":
                     try:
-                        tel = parse_scandata(body)
+                        tels.append(parse_scandata(body))
                     except TelegramError as e:
                         self._malformed(str(e))
-                        continue
-                    t = clock.stamp(tel, t_host) if self.stamp == "device" else t_host
-                    self.stats["scans"] += 1
-                    yield telegram_to_scan(tel, t, self.range_min, self.range_max)
                 elif body.startswith("sEA LMDscandata"):
                     self.subscribed = body.split()[-1:] == ["1"]
                 elif kind == "sFA":
@@ -308,6 +314,10 @@ class SickLaser:
                     self._malformed(f"unknown telegram {body[:40]!r}")
             if framer.dropped > dropped:
                 self._malformed(f"{framer.dropped - dropped} run(s) of bytes outside STX … ETX")
+            stamps = clock.stamp_all(tels, t_host) if self.stamp == "device" else [t_host] * len(tels)
+            for tel, t in zip(tels, stamps):
+                self.stats["scans"] += 1
+                yield telegram_to_scan(tel, t, self.range_min, self.range_max)
 
     def close(self) -> None:
         """Unsubscribe (best effort), close the socket; ``scans()`` ends."""
