@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import InputError, StemmapError
 from ..evaluate import TreeSet, read_reference, tree_set
+from ..io.text import read_table
 
 DEFAULT_MIN_DBH_CM = 7.0  # the inventory threshold when a table does not say
 
@@ -94,11 +95,7 @@ def read_campaign(path: str | Path, label: str, date: str | None = None, plot=No
 
 def _read_table(path: Path, plot, label: str) -> TreeSet:
     """A trees table: our trees.csv (every column) or any tally (``read_reference``)."""
-    try:
-        head = path.read_text(encoding="utf-8", errors="replace").splitlines()[:1]
-    except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
-    cols = [c.strip() for c in head[0].split(",")] if head else []
+    cols, _, _ = read_table(path)
     if plot is None and {"tree_id", "x", "y", "dbh_cm", "quality"} <= set(cols):
         return tree_set(path)  # our own trees.csv, outside its folder
     try:

@@ -21,8 +21,7 @@ import numpy as np
 from ..evaluate import TreeSet
 from ..geometry.rigid import apply
 from .match import Correspondence, Settings
-
-BREAST_HEIGHT_M = 1.3
+from .sections import BREAST_HEIGHT_M
 
 TREE_COLUMNS = ["status", "old_id", "new_id", "x_m", "y_m", "x_new_m", "y_new_m", "distance_m",
                 "dbh_old_cm", "dbh_new_cm", "dbh_change_cm", "dbh_change_method", "dbh_increment_cm_per_year",

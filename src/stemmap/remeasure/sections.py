@@ -22,11 +22,11 @@ import numpy as np
 
 from ..geometry.rigid import apply
 from ..inventory import read_trees_csv
+from ..pipeline import CLASS_STEM
 
 BAND_M = (1.0, 1.6)  # heights above the ground of the points fitted, m
 BREAST_HEIGHT_M = 1.3
 MIN_POINTS = 20
-CLASS_STEM = 64
 HUBER_K = 2.0  # Huber weights beyond this many robust σ
 TRIM_K = 3.0  # points beyond this many robust σ of the first fit are dropped
 MAX_OFF = 0.15  # a joint radius this far (relative) from its inventory's DBH has gone astray
