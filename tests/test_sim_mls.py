@@ -35,6 +35,8 @@ def _read(bag):
         types = {c.topic: c.msgtype for c in r.connections}
         for c, _, raw in r.messages():
             m = r.deserialize(raw, c.msgtype)
+            if c.msgtype == "tf2_msgs/msg/TFMessage":
+                continue
             t = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
             if c.msgtype == "sensor_msgs/msg/PointCloud2":
                 clouds.append((t, np.frombuffer(bytes(m.data), POINT_DTYPE), m))
@@ -69,7 +71,8 @@ def test_files_and_summary(walk_run):
 
 def test_bags_read_back_same_messages(bags):
     (t2, c2, i2), (t1, c1, i1) = bags["log_ros2"], bags["log.bag"]
-    assert t2 == t1 == {"/velodyne_points": "sensor_msgs/msg/PointCloud2", "/imu/data": "sensor_msgs/msg/Imu"}
+    assert t2 == t1 == {"/velodyne_points": "sensor_msgs/msg/PointCloud2", "/imu/data": "sensor_msgs/msg/Imu",
+                        "/tf_static": "tf2_msgs/msg/TFMessage"}
     assert len(c2) == len(c1) == 30 and len(i2) == len(i1) == 600
     for a, b in zip(c2, c1):
         assert a[0] == pytest.approx(b[0], abs=1e-9) and np.array_equal(a[1], b[1])
@@ -106,8 +109,14 @@ def test_imu_gravity_and_rotation_agree_with_truth(walk_run, bags):
     out, _ = walk_run
     _, _, imu = bags["log_ros2"]
     ti = np.array([i[0] for i in imu])
-    gyro = np.array([i[1] for i in imu])
-    acc = np.array([i[2] for i in imu])
+    # the IMU is mounted rotated (truth.json): its samples into the lidar's frame with the bag's /tf_static
+    from stemmap.io.tf import read_frames
+    R = read_frames(out / "log_ros2").lookup("velodyne", "imu")[:3, :3]
+    r, p, y = json.loads((out / "truth.json").read_text())["frames"]["imu_rpy_deg_in_lidar"]
+    np.testing.assert_allclose(R, Rotation.from_euler("ZYX", [y, p, r], degrees=True).as_matrix(), atol=1e-9)
+    assert np.abs(R - np.eye(3)).max() > 0.5
+    gyro = np.array([i[1] for i in imu]) @ R.T
+    acc = np.array([i[2] for i in imu]) @ R.T
     # standing still for the first second: the specific force is gravity, +9.81 up the sensor's z
     still = ti < CLOCK_START + 0.8
     assert np.linalg.norm(acc[still].mean(axis=0)) == pytest.approx(9.81, abs=0.15)

@@ -99,6 +99,7 @@ class Mangled:
     def __init__(self, path: Path, gnss: bool = False, break_after: int | None = None):
         self.log = open_log2d(path)
         self.path, self.kind, self.n_scans = path, "test", self.log.n_scans
+        self.frames, self.frame_ids = self.log.frames, self.log.frame_ids  # the mounts (lever arm, IMU)
         self.gnss, self.break_after = gnss, break_after
         self.laser_topic = self.gnss_topic = None
 

@@ -31,6 +31,10 @@ CSV details (what the writer does and the reader expects):
 - ``gnss.csv`` holds only the diagonal of ``cov_enu``; the off-diagonals are lost (bags keep
   them). Columns are found by name; extra columns are ignored. ``scan_time``, ``time_increment``
   and intensities are kept by the bags only.
+- the sensor mounts: the bags' ``/tf_static``; the CSV folder's optional ``frames.csv``
+  (``parent_frame, child_frame, x_m, y_m, z_m, roll_deg, pitch_deg, yaw_deg``: each child's pose
+  in its parent, R = Rz(yaw) Ry(pitch) Rx(roll)), whose sensors are the frames ``laser``,
+  ``gnss`` and ``imu``.
 
 Record order: bags replay messages in their record time; the writer records each message at
 its stamp (or ``t_record``) but never earlier than the previous one, so the bags replay in the
@@ -52,6 +56,7 @@ import numpy as np
 
 from ..errors import InputError
 from .rosbag import _pick, _reader, _stamp, _topic_list, time_msg
+from .tf import Frames, first_frame_ids, frames_from_reader, rpy_deg, transform, write_tf_static
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
@@ -61,6 +66,9 @@ LASER_COLUMNS = ("t", "angle_min_deg", "angle_increment_deg", "range_min_m", "ra
 GNSS_COLUMNS = ("t", "lat_deg", "lon_deg", "alt_m", "status", "var_e_m2", "var_n_m2", "var_u_m2")
 IMU_COLUMNS = ("t", "gyro_x_deg_s", "gyro_y_deg_s", "gyro_z_deg_s",
                "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2")
+FRAMES_COLUMNS = ("parent_frame", "child_frame", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg")
+#: the frames of the CSV folder's sensors (its files carry no frame ids)
+CSV_FRAME_IDS = {"scan": "laser", "fix": "gnss", "imu": "imu"}
 #: NavSatFix.position_covariance_type
 COV_UNKNOWN, COV_APPROXIMATED, COV_DIAGONAL_KNOWN, COV_KNOWN = 0, 1, 2, 3
 FORMATS = ("ros1", "ros2", "csv")
@@ -169,6 +177,9 @@ class _BagOut:
                      linear_acceleration_covariance=np.zeros(9))
         self._write("imu", ns, msg, IMU)
 
+    def tf_static(self, ns: int, edges, t: float) -> None:
+        write_tf_static(self.writer, self.ts, self.serialize, edges, t, not self.ros2, ns)
+
     def close(self) -> None:
         self.writer.close()
 
@@ -221,6 +232,13 @@ class _CsvOut:
 
     def imu(self, t: float, gyro: np.ndarray, acc: np.ndarray) -> None:
         self.imu_f.write(",".join(map(_num, (t, *np.degrees(gyro), *acc))) + "\n")
+
+    def tf_static(self, edges) -> None:
+        with open(self.folder / "frames.csv", "w", encoding="utf-8", newline="") as f:
+            f.write(",".join(FRAMES_COLUMNS) + "\n")
+            for parent, child, M in edges:
+                M = np.asarray(M, float)
+                f.write(",".join([parent, child, *map(_num, M[:3, 3]), *map(_num, rpy_deg(M))]) + "\n")
 
     def close(self, ok: bool) -> None:
         for f in (self.body, self.gnss, self.imu_f):
@@ -304,6 +322,15 @@ class LogWriter2D:
             self.csv.imu(t, gyro, acc)
         self.counts["imu"] += 1
 
+    def tf_static(self, edges, t: float) -> None:
+        """The sensor mounts: (parent, child, parent ← child 4×4) edges, as one /tf_static
+        message at ``t`` in the bags and ``frames.csv`` in the CSV folder."""
+        ns = self._record_ns(t, None)
+        for b in self.bags:
+            b.tf_static(ns, edges, t)
+        if self.csv is not None:
+            self.csv.tf_static(edges)
+
     def paths(self) -> dict[str, Path]:
         """The final output of each format."""
         return {f: self.out_dir / OUT_NAMES[f] for f in self.formats}
@@ -360,6 +387,8 @@ class Log2D:
     n_scans: int
     gnss_topic: str | None = None       # None: no GNSS in the log
     imu_topic: str | None = None        # None: no IMU in the log
+    frames: Frames = field(default_factory=Frames)   # the sensor mounts (/tf_static, /tf, frames.csv)
+    frame_ids: dict = field(default_factory=dict)    # "scan"/"fix"/"imu" → the messages' frame_id
     _events: Callable[[tuple[str, ...]], Iterator[Event]] = field(default=None, repr=False)
 
     def scans(self) -> Iterator[Scan]:
@@ -423,6 +452,8 @@ def _open_bag(path: Path, kind: str, laser_topic, gnss_topic, imu_topic) -> Log2
         imus = _pick(reader, path, IMU, imu_topic, False)
         n = sum(c.msgcount for c in lasers)
         listing = _topic_list(reader)
+        frames = frames_from_reader(reader, path)
+        frame_ids = first_frame_ids(reader, {"scan": lasers, "fix": fixes, "imu": imus})
     finally:
         reader.close()
     if n == 0:
@@ -433,8 +464,8 @@ def _open_bag(path: Path, kind: str, laser_topic, gnss_topic, imu_topic) -> Log2
         return conns[0].topic if conns and (named or sum(c.msgcount for c in conns)) else None
 
     topics = {"scan": lasers[0].topic, "fix": found(fixes, gnss_topic), "imu": found(imus, imu_topic)}
-    return Log2D(path, kind, topics["scan"], n, topics["fix"], topics["imu"],
-                 _events=lambda kinds: _bag_events(path, {topics[k]: k for k in kinds if topics[k]}))
+    return Log2D(path, kind, topics["scan"], n, topics["fix"], topics["imu"], frames,
+                 {k: v for k, v in frame_ids.items() if topics[k]}, _events=lambda kinds: _bag_events(path, {topics[k]: k for k in kinds if topics[k]}))
 
 
 def _scan_msg(m) -> Scan:
@@ -530,8 +561,33 @@ def _open_csv(folder: Path) -> Log2D:
         merged = its[0] if len(its) == 1 else heapq.merge(*its, key=lambda e: e[1])
         return ((kind, obj) for kind, _, obj in merged)
 
+    frames = _read_frames_csv(folder / "frames.csv") if (folder / "frames.csv").exists() else Frames()
+    ids = {k: CSV_FRAME_IDS[k] for k, present in (("scan", True), ("fix", gcols), ("imu", icols)) if present}
     return Log2D(folder, "csv", "laser.csv", n, "gnss.csv" if gcols else None,
-                 "imu.csv" if icols else None, _events=events)
+                 "imu.csv" if icols else None, frames, ids, _events=events)
+
+
+def _read_frames_csv(path: Path) -> Frames:
+    """frames.csv (module docstring) as a frame tree."""
+    from scipy.spatial.transform import Rotation
+    cols = _header(path, FRAMES_COLUMNS)
+    frames = Frames()
+    with open(path, encoding="utf-8", newline="") as f:
+        f.readline()
+        for lineno, line in enumerate(f, 2):
+            if not line.strip():
+                continue
+            cells = [c.strip() for c in line.rstrip("\r\n").split(",")]
+            if len(cells) != len(cols):
+                raise InputError(path, f"line {lineno}: {len(cells)} cells, the header has {len(cols)}")
+            row = dict(zip(cols, cells))
+            try:
+                v = [float(row[c]) for c in FRAMES_COLUMNS[2:]]
+            except ValueError:
+                raise _bad_cell(path, lineno, cols, cells) from None
+            q = Rotation.from_euler("ZYX", v[5:2:-1], degrees=True).as_quat()
+            frames.add(row["parent_frame"], row["child_frame"], transform(v[:3], q), "frames.csv")
+    return frames
 
 
 def _bad_cell(path: Path, lineno: int, names: list[str], cells: list[str]) -> InputError:

@@ -4,7 +4,9 @@ Topics are found by message TYPE (``sensor_msgs/msg/PointCloud2``, ``sensor_msgs
 given by the user overrides. A PointCloud2 is decoded from its own ``fields`` (names, offsets,
 datatypes, endianness): x, y, z are required; a per-point time (``time``, ``t``, ``timestamp``, ...,
 relative or absolute, s/ms/µs/ns: detected on the first sweep), ``intensity`` and ``ring`` are optional.
-Sweeps are yielded one at a time, so a long walk is never held by the reader.
+Sweeps are yielded one at a time, so a long walk is never held by the reader. The sensor mounts
+come from the bag's ``/tf_static`` and ``/tf`` (:mod:`.tf`), the sensors' frames from the first
+messages' ``header.frame_id``.
 """
 from __future__ import annotations
 
@@ -60,6 +62,8 @@ class Log:
     cloud_topic: str
     n_sweeps: int | None             # None: not known before reading (PCAP)
     imu_topic: str | None = None
+    frames: "Frames" = field(default_factory=lambda: _no_frames())  # the sensor mounts (/tf_static, /tf)
+    frame_ids: dict = field(default_factory=dict)  # "cloud"/"imu" → the messages' frame_id
     _sweeps: Callable[[], Iterator[Sweep]] | None = field(default=None, repr=False)
     _imu: Callable[[], ImuSamples | None] | None = field(default=None, repr=False)
 
@@ -68,6 +72,11 @@ class Log:
 
     def imu(self) -> ImuSamples | None:
         return self._imu() if self._imu is not None else None
+
+
+def _no_frames():
+    from .tf import Frames
+    return Frames()
 
 
 def is_bag(path: Path) -> bool:
@@ -157,13 +166,16 @@ def open_bag(path: Path, topic: str | None = None, imu_topic: str | None = None)
         imus = _pick(reader, path, IMU_TYPE, imu_topic, imu_topic is not None)
         n = sum(c.msgcount for c in clouds)
         kind = "ros1" if path.suffix.lower() == ".bag" else "ros2"
+        from .tf import first_frame_ids, frames_from_reader
+        frames = frames_from_reader(reader, path)
+        frame_ids = first_frame_ids(reader, {"cloud": clouds, "imu": imus})
     finally:
         reader.close()
     if n == 0:
         raise InputError(path, f"the point-cloud topic {clouds[0].topic} has no messages")
     cloud_topic = clouds[0].topic
     imu_name = imus[0].topic if imus else None
-    return Log(path, kind, cloud_topic, n, imu_name,
+    return Log(path, kind, cloud_topic, n, imu_name, frames, frame_ids,
                _sweeps=lambda: _iter_sweeps(path, cloud_topic),
                _imu=(lambda: _read_imu(path, imu_name)) if imu_name else None)
 

@@ -2,8 +2,10 @@
 sweep), its bias tracked from the ICP's own rotations, and gravity for levelling the map.
 
 Kept simple and honest: no IMU preintegration of velocity or position (the accelerometer's double
-integral drifts within seconds on a walking operator); the extrinsic lidar→IMU rotation is taken as
-identity (the imu frame is the sensor's); the gyro bias is a running mean of the disagreement
+integral drifts within seconds on a walking operator); the samples are turned into the lidar's frame
+by the mount's rotation (:func:`mount_rotation`: the bag's /tf_static or /tf, identity when it has
+none; the lever arm between the two is ignored: its centripetal acceleration averages out over a
+walk); the gyro bias is a running mean of the disagreement
 between the gyro's and the ICP's rotation per sweep; the accelerometer bias is not estimated, so it
 tilts the levelling by about bias/g (0.1° for 0.02 m/s²).
 """
@@ -13,6 +15,21 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..io.rosbag import ImuSamples
+
+
+def mount_rotation(log) -> tuple[np.ndarray, str]:
+    """R lidar ← IMU (3×3) from the log's frames (the PointCloud2's and the Imu's frame_id) and
+    its source ("/tf_static", "/tf"; "none": identity, the IMU taken as aligned with the lidar)."""
+    frames, ids = getattr(log, "frames", None), getattr(log, "frame_ids", None) or {}
+    if frames is None:
+        return np.eye(3), "none"
+    M, src = frames.mount(ids.get("cloud"), ids.get("imu"))
+    return (np.eye(3), "none") if M is None else (M[:3, :3].copy(), src)
+
+
+def rotated(samples: ImuSamples, R: np.ndarray) -> ImuSamples:
+    """The samples in another frame: gyro and specific force turned by R (new ← IMU)."""
+    return ImuSamples(samples.t, samples.gyro @ R.T, samples.acc @ R.T)
 
 
 class Gyro:

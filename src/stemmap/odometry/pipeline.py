@@ -19,7 +19,7 @@ from ..io.las import write_las
 from ..io.rosbag import ImuSamples, Log
 from ..progress import Steps
 from .deskew import deskew, deskewed_sweep
-from .imu import Gyro, gravity_up, levelling
+from .imu import Gyro, gravity_up, levelling, mount_rotation, rotated
 from .kiss import Kiss, auto_voxel
 from .poses import motion_vectors, relative, write_tum
 from .settings import OdometryConfig
@@ -42,7 +42,9 @@ class Tracked:
     sweeps: list[StoredSweep]
     voxel: float
     deskewed: bool
-    imu: ImuSamples | None                 # the IMU used (None: absent, disabled or on another clock)
+    imu: ImuSamples | None                 # the IMU used, in the lidar's frame (None: absent, disabled or on another clock)
+    imu_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))  # R lidar ← IMU applied
+    imu_rotation_source: str = "none"      # "/tf_static", "/tf" or "none" (identity)
 
 
 @dataclass
@@ -55,6 +57,8 @@ class OdometryResult:
     imu_used: bool
     voxel_m: float
     loop_closures: int = 0
+    imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the lidar ← IMU rotation applied (roll, pitch, yaw)
+    imu_rotation_source: str = "none"      # where it came from: "/tf_static", "/tf" or "none" (identity)
     written: list[Path] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -138,6 +142,9 @@ class Tracker:
 def track(log: Log, cfg: OdometryConfig, steps: Steps, warn: Callable[[str], None]) -> Tracked:
     """Register every sweep with KISS-ICP; keep the range-filtered sweeps for the map."""
     imu = log.imu() if cfg.use_imu else None
+    R_li, r_src = mount_rotation(log)
+    if imu is not None and r_src != "none":
+        imu = rotated(imu, R_li)
     tracker: Tracker | None = None
     kept: list[StoredSweep] = []
     warned_time = False
@@ -171,7 +178,7 @@ def track(log: Log, cfg: OdometryConfig, steps: Steps, warn: Callable[[str], Non
     if tracker is None or len(tracker.poses) < 2:
         raise StemmapError(f"{log.path}: fewer than 2 usable sweeps on {log.cloud_topic}")
     return Tracked(np.array(tracker.stamps), np.array(tracker.poses), kept, tracker.voxel,
-                   deskewed=cfg.deskew and not warned_time, imu=imu)
+                   deskewed=cfg.deskew and not warned_time, imu=imu, imu_rotation=R_li, imu_rotation_source=r_src)
 
 
 def map_frame(tr: Tracked, warn: Callable[[str], None]) -> tuple[np.ndarray, bool]:
@@ -268,5 +275,7 @@ def odometry(log: Log, outdir: OutputDir, cfg: OdometryConfig, steps: Steps) -> 
         cloud = build_map(tr.stamps, poses, tr.sweeps, cfg.map_voxel_m, tr.deskewed, advance)
         tr.sweeps.clear()
         write_las(outdir.path("map.laz"), cloud)
+    from ..io.tf import rpy_deg
     return OdometryResult(tr.stamps, poses, len(cloud), levelled, tr.deskewed, tr.imu is not None,
-                          tr.voxel, closures, timings=steps.timings)
+                          tr.voxel, closures, tuple(round(v, 4) for v in rpy_deg(tr.imu_rotation)),
+                          tr.imu_rotation_source, timings=steps.timings)

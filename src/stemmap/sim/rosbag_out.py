@@ -4,8 +4,15 @@ CDR) and a ROS 1 bag (rosbags' writers).
 - ``sensor_msgs/msg/PointCloud2`` on ``/velodyne_points`` (frame ``velodyne``): one message per
   sweep, laid out like the velodyne driver's PointXYZIRT (point_step 32: x 0, y 4, z 8,
   intensity 16 as FLOAT32, ring 20 as UINT16, time 24 as FLOAT32 = seconds after the stamp),
+  returns only (``height`` 1, dense); or, for an Ouster, on ``/ouster/points`` (frame
+  ``os_sensor``) as ouster-ros writes its original point type: organized (``height`` = beams =
+  rings, ``width`` = columns, row by row; no return = all zero but ``t``), point_step 48: x 0,
+  y 4, z 8 FLOAT32, intensity 16 FLOAT32 (signal, photons), t 20 UINT32 (ns after the stamp),
+  reflectivity 24 UINT16, ring 26 UINT16, ambient 28 UINT16, range 32 UINT32 (mm),
 - ``sensor_msgs/msg/Imu`` on ``/imu/data`` (frame ``imu``), orientation unknown
-  (``orientation_covariance[0] = -1``).
+  (``orientation_covariance[0] = -1``),
+- ``tf2_msgs/msg/TFMessage`` on ``/tf_static``: the mounts (the cloud frame → each mounted frame),
+  once at the start.
 
 Record (bag) times: a sweep is published when it is complete (stamp + sweep period), an IMU
 sample at its stamp; messages are written in record-time order by the caller.
@@ -19,11 +26,18 @@ from pathlib import Path
 import numpy as np
 
 from ..io.rosbag import open_writer, time_msg
+from ..io.tf import write_tf_static
 
 #: the velodyne driver's PointXYZIRT record (bytes 12–15, 22–23, 28–31 padding)
 POINT_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
                         "offsets": [0, 4, 8, 16, 20, 24], "itemsize": 32})
+#: ouster-ros' original point record (bytes 12–15, 30–31, 36–47 padding)
+OUSTER_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
+                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+                         "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48})
+#: PointField datatypes of the records' fields
+_PF = {"<f4": "FLOAT32", "<u4": "UINT32", "<u2": "UINT16"}
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 IMU = "sensor_msgs/msg/Imu"
 
@@ -36,18 +50,36 @@ def pack_points(xyz: np.ndarray, intensity: np.ndarray, ring: np.ndarray, time: 
     return rec.view(np.uint8).reshape(-1)
 
 
-class _Bag:
-    """One bag (ROS 1 or ROS 2) with the two connections and a message factory."""
+def pack_ouster(n_beams: int, n_columns: int, column: np.ndarray, ring: np.ndarray, xyz: np.ndarray,
+                signal: np.ndarray, reflectivity: np.ndarray, range_m: np.ndarray, t_column_ns: np.ndarray,
+                ambient: np.ndarray) -> np.ndarray:
+    """An organized Ouster cloud's data bytes: the returns at (ring, column); every pixel has its
+    row's ``ring``, its column's ``t`` (``t_column_ns``) and its own ``ambient`` (beams × columns)."""
+    rec = np.zeros((n_beams, n_columns), OUSTER_DTYPE)
+    rec["t"] = t_column_ns[None, :]
+    rec["ring"] = np.arange(n_beams)[:, None]
+    rec["ambient"] = ambient
+    px = rec[ring, column]
+    px["x"], px["y"], px["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    px["intensity"], px["reflectivity"] = signal, reflectivity
+    px["range"] = np.round(range_m * 1000.0)
+    rec[ring, column] = px
+    return rec.view(np.uint8).reshape(-1)
 
-    def __init__(self, path: Path, ros2: bool, cloud_topic: str, imu_topic: str):
+
+class _Bag:
+    """One bag (ROS 1 or ROS 2) with the two connections and a message factory; ``record``: the
+    points' layout (:data:`POINT_DTYPE` or :data:`OUSTER_DTYPE`)."""
+
+    def __init__(self, path: Path, ros2: bool, cloud_topic: str, imu_topic: str, record: np.dtype = POINT_DTYPE):
         self.ros2 = ros2
         self.writer, self.ts, self.serialize = open_writer(path, ros2)
         self.c_cloud = self.writer.add_connection(cloud_topic, POINTCLOUD2, typestore=self.ts)
         self.c_imu = self.writer.add_connection(imu_topic, IMU, typestore=self.ts)
         PF = self.ts.types["sensor_msgs/msg/PointField"]
-        self.fields = [PF(name=n, offset=o, datatype=d, count=1) for n, o, d in
-                       (("x", 0, PF.FLOAT32), ("y", 4, PF.FLOAT32), ("z", 8, PF.FLOAT32),
-                        ("intensity", 16, PF.FLOAT32), ("ring", 20, PF.UINT16), ("time", 24, PF.FLOAT32))]
+        self.record = record
+        self.fields = [PF(name=n, offset=record.fields[n][1], datatype=getattr(PF, _PF[record.fields[n][0].str]),
+                          count=1) for n in record.names]
         self.seq = {"cloud": 0, "imu": 0}
 
     def header(self, stamp: float, frame: str, kind: str):
@@ -59,12 +91,12 @@ class _Bag:
         self.seq[kind] += 1
         return h
 
-    def cloud(self, t_record: float, stamp: float, data: np.ndarray, frame: str) -> None:
-        n = len(data) // POINT_DTYPE.itemsize
+    def cloud(self, t_record: float, stamp: float, data: np.ndarray, frame: str, height: int = 1) -> None:
+        step = self.record.itemsize
+        n = len(data) // step // height
         msg = self.ts.types[POINTCLOUD2](
-            header=self.header(stamp, frame, "cloud"), height=1, width=n, fields=self.fields,
-            is_bigendian=False, point_step=POINT_DTYPE.itemsize, row_step=POINT_DTYPE.itemsize * n,
-            data=data, is_dense=True)
+            header=self.header(stamp, frame, "cloud"), height=height, width=n, fields=self.fields,
+            is_bigendian=False, point_step=step, row_step=step * n, data=data, is_dense=height == 1)
         self.writer.write(self.c_cloud, int(round(t_record * 1e9)), self.serialize(msg, POINTCLOUD2))
 
     def imu(self, stamp: float, gyro: np.ndarray, acc: np.ndarray, gyro_var: float, acc_var: float,
@@ -82,6 +114,9 @@ class _Bag:
                      linear_acceleration_covariance=np.diag([acc_var] * 3).ravel())
         self.writer.write(self.c_imu, int(round(stamp * 1e9)), self.serialize(msg, IMU))
 
+    def tf_static(self, edges, t: float) -> None:
+        write_tf_static(self.writer, self.ts, self.serialize, edges, t, not self.ros2)
+
     def close(self) -> None:
         self.writer.close()
 
@@ -89,23 +124,33 @@ class _Bag:
 class LogWriter:
     """Write the same messages into ``ros2_dir`` (a ROS 2 bag folder) and ``ros1_path`` (a .bag);
     both are written into a staging folder beside them and moved into place on a clean close (an
-    aborted run leaves no half-written bag under the final names)."""
+    aborted run leaves no half-written bag under the final names). ``mounts``: frame → 4×4 pose in
+    the cloud's frame, written to ``/tf_static`` at ``t_start``. ``record``: the points' layout
+    (:data:`OUSTER_DTYPE`: write organized clouds with :meth:`cloud_data`)."""
 
     def __init__(self, ros2_dir: str | Path, ros1_path: str | Path, cloud_topic: str = "/velodyne_points",
-                 imu_topic: str = "/imu/data", cloud_frame: str = "velodyne", imu_frame: str = "imu"):
+                 imu_topic: str = "/imu/data", cloud_frame: str = "velodyne", imu_frame: str = "imu",
+                 mounts: dict | None = None, t_start: float = 0.0, record: np.dtype = POINT_DTYPE):
         self.final = (Path(ros2_dir), Path(ros1_path))
         self.staging = self.final[0].parent / f".log.tmp{os.getpid()}"
         _remove(self.staging)
         self.staging.mkdir(parents=True)
         self.tmp = (self.staging / self.final[0].name, self.staging / self.final[1].name)
         self.frames = (cloud_frame, imu_frame)
-        self.bags = [_Bag(self.tmp[0], True, cloud_topic, imu_topic), _Bag(self.tmp[1], False, cloud_topic, imu_topic)]
+        self.bags = [_Bag(self.tmp[0], True, cloud_topic, imu_topic, record),
+                     _Bag(self.tmp[1], False, cloud_topic, imu_topic, record)]
         self.counts = {"cloud": 0, "imu": 0}
+        if mounts:
+            for b in self.bags:
+                b.tf_static([(cloud_frame, name, M) for name, M in mounts.items()], t_start)
 
     def cloud(self, t_record: float, stamp: float, xyz, intensity, ring, time) -> None:
-        data = pack_points(xyz, intensity, ring, time)
+        self.cloud_data(t_record, stamp, pack_points(xyz, intensity, ring, time))
+
+    def cloud_data(self, t_record: float, stamp: float, data: np.ndarray, height: int = 1) -> None:
+        """A cloud already packed in the writer's record layout, ``height`` rows."""
         for b in self.bags:
-            b.cloud(t_record, stamp, data, self.frames[0])
+            b.cloud(t_record, stamp, data, self.frames[0], height)
         self.counts["cloud"] += 1
 
     def imu(self, stamp: float, gyro, acc, gyro_var: float, acc_var: float) -> None:
