@@ -1,7 +1,8 @@
 """A SICK-LMS-like 2D laser scanner cast into a world of vertical objects (issue 5, scenario atv-2d).
 
 The sensor (:class:`LaserSensor`): 180° field of view at 0.5° (361 beams), 25 Hz, 40 m, range
-noise σ 1 cm, a beam of finite width (10 mrad full width) and ~1.5 % dropouts.
+noise σ 1 cm, a beam of finite width (10 mrad full divergence, from an exit aperture ``beam_exit_mm``
+wide: the footprint at range ρ is exit + ρ · divergence wide) and ~1.5 % dropouts.
 
 The world (:class:`Obstacles`): every object the scan plane can cut is a stack of horizontal
 cross-sections — an (elliptic) circle whose centre, radius and height range are given per object:
@@ -14,8 +15,10 @@ cross-sections — an (elliptic) circle whose centre, radius and height range ar
 
 One scan (:func:`cast_scan`), step by step:
 
-1. the sub-rays: ``sub_rays`` directions spread over the beam width around every beam, in the
-   laser's (tilted) plane, rotated into the world by the laser's attitude;
+1. the sub-rays: ``sub_rays`` directions spread over the beam's divergence around every beam, in
+   the laser's (tilted) plane, rotated into the world by the laser's attitude; their origins spread
+   likewise across the exit aperture (perpendicular to the beam, in the scan plane), the leftmost
+   origin with the leftmost direction, so the footprint widens linearly from the exit width;
 2. culling: objects within range (KD-tree on their centres), their bearing in the scan plane and
    angular half-width give the interval of beams that can touch them (pairs beam × object);
 3. the cut: the height at which a sub-ray meets an object (the plane rises or falls with range
@@ -52,7 +55,8 @@ class LaserSensor:
     max_range_m: float = 40.0          # no return beyond (inf)
     min_range_m: float = 0.05
     noise_m: float = 0.01              # range noise σ
-    beam_width_mrad: float = 10.0      # full width of the footprint (divergence)
+    beam_width_mrad: float = 10.0      # full divergence of the footprint, mrad
+    beam_exit_mm: float = 0.0          # width of the beam where it leaves the window (0: a point origin), mm
     sub_rays: int = 7                  # rays across the footprint (1: an ideal thin beam)
     min_sub_hits: int = 2              # sub-rays an echo needs (energy threshold)
     mix_span_m: float = 1.0            # returns this close behind the first one mix into it (mixed pixels)
@@ -61,8 +65,8 @@ class LaserSensor:
     def __post_init__(self):
         if not 1 <= self.fov_deg <= 360 or self.resolution_deg <= 0:
             raise StemmapError("fov_deg must be within 1–360 and resolution_deg > 0")
-        if self.max_range_m <= self.min_range_m or self.noise_m < 0 or self.beam_width_mrad < 0:
-            raise StemmapError("max_range_m must exceed min_range_m; noise_m and beam_width_mrad must be >= 0")
+        if self.max_range_m <= self.min_range_m or self.noise_m < 0 or self.beam_width_mrad < 0 or self.beam_exit_mm < 0:
+            raise StemmapError("max_range_m must exceed min_range_m; noise_m, beam_width_mrad and beam_exit_mm must be >= 0")
         if self.sub_rays < 1 or not 1 <= self.min_sub_hits <= self.sub_rays:
             raise StemmapError("sub_rays must be >= 1 and min_sub_hits within 1..sub_rays")
         if not 0 <= self.dropout < 1 or self.rate_hz <= 0:
@@ -89,6 +93,14 @@ class LaserSensor:
         if self.sub_rays == 1 or w == 0:
             return np.zeros(1)
         return (np.arange(self.sub_rays) + 0.5) / self.sub_rays * w - w / 2
+
+    def sub_origins(self) -> np.ndarray:
+        """Lateral offsets of the sub-rays' origins across the exit aperture (left positive;
+        the i-th goes with the i-th of :meth:`sub_offsets`), m."""
+        e = self.beam_exit_mm * 1e-3
+        if self.sub_rays == 1 or e == 0:
+            return np.zeros(1)
+        return (np.arange(self.sub_rays) + 0.5) / self.sub_rays * e - e / 2
 
 
 @dataclass
@@ -180,7 +192,7 @@ def _beam_intervals(obst: Obstacles, idx: np.ndarray, origin: np.ndarray, R: np.
     loc = v @ np.linalg.inv(R[:2, :2]).T  # in-plane direction (cos θ, sin θ) ∝ R₂⁻¹ · (dx, dy)
     bearing = np.arctan2(loc[:, 1], loc[:, 0])
     half = np.arcsin(np.clip(obst.r_bound[idx] / np.maximum(dist, 1e-6), 0, 1)) + np.radians(0.05)
-    reach = half + sensor.beam_width_mrad * 1e-3 / 2
+    reach = half + sensor.beam_width_mrad * 1e-3 / 2 + sensor.beam_exit_mm * 1e-3 / 2 / np.maximum(dist, 1e-3)
     i0 = np.ceil((bearing - reach - sensor.angle_min) / sensor.angle_increment).astype(np.int64)
     i1 = np.floor((bearing + reach - sensor.angle_min) / sensor.angle_increment).astype(np.int64)
     return np.clip(i0, 0, sensor.n_beams), np.clip(i1, -1, sensor.n_beams - 1), bearing, half
@@ -210,8 +222,14 @@ def _cut_objects(obst: Obstacles, origin: np.ndarray, R: np.ndarray, D: np.ndarr
     beam = i0[j] + np.arange(len(j)) - start
     off = sensor.sub_offsets()
     ang = (sensor.angle_min + sensor.angle_increment * beam)[:, None] + off[None, :]
-    near = np.abs(ang - bearing[j][:, None]) <= half[j][:, None]
+    lat = np.broadcast_to(sensor.sub_origins(), ang.shape)
+    near = np.abs(ang - bearing[j][:, None]) <= half[j][:, None] + np.abs(lat) / np.maximum(dist[j], 1e-3)[:, None]
     sub = (beam[:, None] * K + np.arange(K)[None, :])[near]
+    start = np.broadcast_to(origin, (len(sub), 3))
+    if np.any(lat):  # each sub-ray leaves the aperture beside the laser's centre
+        a = ang[near]
+        perp = np.column_stack([-np.sin(a), np.cos(a), np.zeros_like(a)]) @ R.T
+        start = origin[None, :] + lat[near][:, None] * perp
     j = np.broadcast_to(j[:, None], near.shape)[near]
     o, dist = idx[j], dist[j]
     d = D.reshape(-1, 3)[sub]
@@ -219,7 +237,7 @@ def _cut_objects(obst: Obstacles, origin: np.ndarray, R: np.ndarray, D: np.ndarr
     dhx, dhy, tan_e = d[:, 0] / hn, d[:, 1] / hn, d[:, 2] / hn
     # step 3: the height above the object's ground where the sub-ray meets it
     u0 = np.maximum(dist - obst.r_ref[o], 0.0)
-    h = origin[2] + u0 * tan_e - obst.z_ground[o]
+    h = start[:, 2] + u0 * tan_e - obst.z_ground[o]
     top, href = obst.top[o], obst.h_ref[o]
     ok = (h >= 0) & (h <= top)
     r = np.where(obst.shape[o] == 0, obst.r_ref[o] - obst.taper[o] * (h - href),
@@ -232,7 +250,7 @@ def _cut_objects(obst: Obstacles, origin: np.ndarray, R: np.ndarray, D: np.ndarr
     sq = np.sqrt(obst.q[o])
     a, b = r / sq, r * sq
     cw, sw = np.cos(obst.orient[o]), np.sin(obst.orient[o])
-    px, py = origin[0] - cx, origin[1] - cy
+    px, py = start[:, 0] - cx, start[:, 1] - cy
     pu, pv = (cw * px + sw * py) / a, (-sw * px + cw * py) / b
     du, dv = (cw * dhx + sw * dhy) / a, (-sw * dhx + cw * dhy) / b
     A = du * du + dv * dv

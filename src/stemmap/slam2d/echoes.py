@@ -1,4 +1,4 @@
-"""Trunk echoes of one 2D laser scan (issue 5, the forest machine's first step).
+"""Trunk echoes of one 2D laser scan (the forest machine's first step).
 
 A scan is a fan of ranges at known bearings. A trunk is a run of neighbouring beams nearer than
 the background on both sides:
@@ -7,8 +7,9 @@ the background on both sides:
    by more than ``jump_m`` plus what the beam spacing allows at that range.
 2. ``trunk_echo`` per segment, the diameter from two estimates, weighted by their variances:
    - the **angular width**: a beam whose footprint touches a trunk returns it, so the beams that
-     hit span the trunk's angular width plus the beam's divergence, less one beam spacing on
-     average; with the width 2α and the nearest range r, the radius is r sin α / (1 − sin α).
+     hit span the trunk's angular width plus the footprint's (the exit width seen from the trunk's
+     range, e / r, plus the divergence), less one beam spacing on average; with the width 2α and
+     the nearest range r, the radius is r sin α / (1 − sin α).
      Uncorrected, this is how 2D-laser diameters ran 40 % high in published work;
    - the **near-arc circle**: the beams inside the edges (the edge beams are the ones the
      footprint widened) fitted by Gauss–Newton with the centre behind them, as seen from the
@@ -32,7 +33,9 @@ class EchoConfig:
     min_range_m: float = 0.5
     max_range_m: float = 40.0
     jump_m: float = 0.15           # a range step beyond this (plus the beam spacing's share) cuts a segment, m
-    divergence_rad: float = 0.0    # the beam's full width (e.g. 0.0087 for a SICK LMS5xx), rad
+    divergence_rad: float = 0.0    # the beam's full divergence (e.g. 0.015 for a SICK LMS1xx), rad
+    exit_m: float = 0.0            # the beam's width where it leaves the laser (e.g. 0.008 for a SICK LMS1xx), m
+    arc_beam: tuple | None = None  # (exit m, divergence rad) of the widest beam expected, for the near-arc's edges (None: the above)
     noise_m: float = 0.01          # the range noise, m
     min_beams: int = 3
     min_dbh_cm: float = 5.0
@@ -159,6 +162,8 @@ class Echoes:
     sd_diameter_m: np.ndarray
     width_rad: np.ndarray = None   # the hits' angular span: beams × spacing (= 2α + the beam's widening)
     near_m: np.ndarray = None      # the nearest range of the hits, m
+    arc_m: np.ndarray = None       # the near-arc circle's own diameter (independent of the beam; nan: none), m
+    arc_sd_m: np.ndarray = None    # … and its standard deviation, m
 
     def __len__(self) -> int:
         return len(self.x)
@@ -171,7 +176,7 @@ class Echoes:
 
 def _empty() -> Echoes:
     z = np.zeros(0)
-    return Echoes(z, z, z, z, z, np.zeros(0, int), z, z, z, z)
+    return Echoes(z, z, z, z, z, np.zeros(0, int), z, z, z, z, z, z)
 
 
 def find_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
@@ -201,12 +206,12 @@ def find_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
         rj = np.where(inside, r[np.clip(j, 0, n_all - 1)], np.inf)
         seen = inside & np.isfinite(rj) & (rj >= cfg.min_range_m) & (rj <= cfg.max_range_m)
         front &= ~(seen & (rj < near + cfg.jump_m))
-    # the angular width: the hits span 2α + divergence − one spacing on average
-    width = np.abs(angles[last] - angles[first]) + spacing - cfg.divergence_rad
-    s = np.sin(np.clip(width / 2, 1e-9, 1.2))
     r_min = np.full(k, np.inf)
     np.minimum.at(r_min, g, rb)
     r_near = r_min + cfg.noise_m  # (the minimum of noisy ranges lies low)
+    # the angular width: the hits span 2α + the footprint's angle − one spacing on average
+    width = np.abs(angles[last] - angles[first]) + spacing - cfg.divergence_rad - cfg.exit_m / r_near
+    s = np.sin(np.clip(width / 2, 1e-9, 1.2))
     r_width = r_near * s / (1 - s)
     bearing = 0.5 * (angles[first] + angles[last])
     sd_width = (r_near + r_width) * spacing / np.sqrt(24)
@@ -215,10 +220,17 @@ def find_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
     p = np.column_stack([rb * np.cos(ab), rb * np.sin(ab)])
     keep = front & (width > 0)
     radius, sd, rmse = r_width.copy(), sd_width.copy(), np.full(k, np.nan)
+    r_arc, sd_arc = np.full(k, np.nan), np.full(k, np.nan)
     # the near-arc circle on the inner beams (the edge beams are the ones the footprint widened)
     inner = (beams != first[g]) & (beams != last[g])
-    arc = keep & (n - 2 >= MIN_ARC_BEAMS)
-    sel = inner & arc[g]
+    # … less the beams whose footprint reaches past the trunk's edge (a partial footprint returns
+    # the part nearer the centre: the arc would look flatter); about one footprint from each edge
+    ex, dv = cfg.arc_beam if cfg.arc_beam is not None else (cfg.exit_m, cfg.divergence_rad)
+    trim = np.maximum(1, np.round((dv + ex / r_near) / max(spacing, 1e-9))).astype(int)
+    pos = beams - first[g]
+    in_arc = (pos >= trim[g]) & (pos <= (n - 1 - trim)[g])
+    arc = keep & (n - 2 * trim >= MIN_ARC_BEAMS)
+    sel = in_arc & arc[g]
     if sel.any():
         ids = np.flatnonzero(arc)
         remap = np.full(k, -1)
@@ -235,6 +247,7 @@ def find_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
         sdf = np.maximum(sd_fit[good] * np.maximum(rm[good], cfg.noise_m), 1e-4)
         w_fit, w_width = 1 / sdf ** 2, 1 / sd_width[gi2] ** 2
         radius[gi2] = (w_fit * r_fit[good] + w_width * r_width[gi2]) / (w_fit + w_width)
+        r_arc[gi2], sd_arc[gi2] = r_fit[good], sdf
         sd[gi2] = np.sqrt(1 / (w_fit + w_width))
     # the centre at that radius (inner beams when there are two or more, else all)
     use = np.where((n - 2 >= 2)[g], inner, True) & keep[g]
@@ -249,7 +262,7 @@ def find_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
     i = np.flatnonzero(keep)
     cx, cy = centre[i, 0], centre[i, 1]
     return Echoes(cx, cy, 2 * radius[i], np.hypot(cx, cy), np.arctan2(cy, cx), n[i], rmse[i], 2 * sd[i],
-                  n[i] * spacing, r_near[i])
+                  n[i] * spacing, r_near[i], 2 * r_arc[i], 2 * sd_arc[i])
 
 
 def trunk_echoes(ranges: np.ndarray, angle_min: float, angle_increment: float,
