@@ -132,14 +132,16 @@ def wgs84_to_utm(epsg: int, lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarra
 
 
 def make_fixes(track: DGPSTrack, true_utm: np.ndarray, alt_m: np.ndarray, epsg: int, rng: np.random.Generator,
-               clock_s: float = 0.0) -> list[Fix]:
+               clock_s: float = 0.0, latency_s: float = 0.0) -> list[Fix]:
     """The NavSatFix messages: the true antenna position (UTM, (n, 2)) plus the error, as WGS84;
     status 2 (differential), −1 with no position in a status outage; the reported ENU covariance
-    (vertical σ twice the horizontal). Silent outages give no message."""
+    (vertical σ twice the horizontal). Silent outages give no message. Each message is stamped
+    ``latency_s`` after its epoch (a receiver stamps a fix when it has computed it: 60–80 ms)."""
     pos = np.asarray(true_utm, float) + track.error_en
     lat, lon = utm_to_wgs84(epsg, pos[:, 0], pos[:, 1])
     alt = np.asarray(alt_m, float) + rng.normal(0, 1, len(pos)) * 2 * track.sigma_m
     fixes = []
+    clock_s = clock_s + latency_s
     for i in np.nonzero(track.emitted)[0]:
         s2 = float(track.sigma_m[i]) ** 2
         cov = np.diag([s2, s2, 4 * s2])

@@ -12,6 +12,10 @@ the reported covariance) and outages. One rigid SE(2) transform local → grid i
    which removes the slow bias, far beyond the reported σ) and IRLS with a Cauchy loss
    (weighted Kabsch per iteration); the transform's covariance from the fit, inflated for the
    residuals' autocorrelation (the bias is not white);
+   with ``latency_s=None`` the fixes' latency τ (a receiver stamps a fix 60–80 ms after its
+   epoch: 14 cm along the track at 2 m/s) is estimated too (:func:`_latency_step`): the path is
+   read at t_fix − τ, and τ refined by Gauss–Newton on the residuals against the antenna's
+   velocity, both high-passed (the slow bias would otherwise leak into τ);
 4. :class:`GnssFusion` — the same incrementally, for the live map in UTM while driving.
 
 Poses are SE(2), world = R(θ) p + t (``stemmap.geometry.rigid``); grid = (E, N) metres.
@@ -123,10 +127,14 @@ class GnssParams:
     gross_m: float = 50.0           # fixes this far beyond the path's reach are gross errors, m
     max_iter: int = 30              # IRLS iterations at most
     tol_m: float = 1e-4             # IRLS stops when no point moves more than this, m
+    max_latency_s: float = 0.25     # a latency estimated beyond ±this is not believed, s
+    max_latency_sd_s: float = 0.05  # … nor one less certain than this (then 0 is used), s
+    latency_window_s: float = 20.0  # the high-pass that removes the slow bias before τ is fitted, s
 
     def __post_init__(self):
         for name in ("max_pose_gap_s", "min_spread_m", "max_heading_sd_deg", "jump_sigma",
-                     "bias_window_s", "cauchy_c", "gross_m", "tol_m"):
+                     "bias_window_s", "cauchy_c", "gross_m", "tol_m", "max_latency_s",
+                     "max_latency_sd_s", "latency_window_s"):
             if not getattr(self, name) > 0:
                 raise StemmapError(f"gnss.{name} must be > 0, got {getattr(self, name)}")
         if self.min_fixes < 3 or self.max_iter < 1:
@@ -150,6 +158,16 @@ class GnssAlignment:
     residual: np.ndarray     # (n_fix, 2) fix − aligned path, E/N m; NaN where not on the path
     inlier: np.ndarray       # (n_fix,) bool, used in the fit
     outlier: np.ndarray      # (n_fix,) bool, flagged as a jump
+    latency_s: float = 0.0   # the fixes' latency used: the path is read at t_fix − latency, s
+    latency_estimate_s: float | None = None  # the latency estimated from the data, s (None: not)
+    latency_sd_s: float | None = None        # its standard error, s
+    latency_note: str = "given"              # "estimated", "given" or why 0 was used
+
+    def latency_summary(self) -> dict:
+        """The latency block of summary.json."""
+        r = (lambda v: None if v is None else round(float(v), 4))
+        return {"used_s": r(self.latency_s), "estimate_s": r(self.latency_estimate_s),
+                "sd_s": r(self.latency_sd_s), "source": self.latency_note}
 
     @property
     def theta(self) -> float:
@@ -174,10 +192,13 @@ class GnssAlignment:
 
 
 def antenna_path(t_pose: np.ndarray, xy_local: np.ndarray, theta_local: np.ndarray | None,
-                 lever_arm_m: Sequence[float] | None, t_fix: np.ndarray, max_gap_s: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 lever_arm_m: Sequence[float] | None, t_fix: np.ndarray, max_gap_s: float,
+                 tilt: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Step 3a: the antenna's local position at each fix time (the path interpolated, plus the
-    lever arm R(θ)·a), and a mask of fixes within the path and not in a gap of it."""
+    lever arm R(θ)·a), and a mask of fixes within the path and not in a gap of it. With a 3D
+    lever arm (x ahead, y left, z up) and the poses' ``tilt`` (n, 2: roll, pitch rad, as
+    :func:`.tilt.level` takes them) the arm is tilted with the machine first: an antenna 2 m
+    above the laser moves 35 cm sideways at 10° of roll."""
     t_pose = np.asarray(t_pose, float)
     xy = np.asarray(xy_local, float).reshape(-1, 2)
     n = len(t_pose)
@@ -192,8 +213,14 @@ def antenna_path(t_pose: np.ndarray, xy_local: np.ndarray, theta_local: np.ndarr
             raise StemmapError("a GNSS lever arm needs the pose headings (theta_local)")
         th = np.interp(t_fix, t_pose, np.unwrap(np.asarray(theta_local, float)))
         a = np.asarray(lever_arm_m, float)
+        ax, ay = np.full(len(t_fix), a[0]), np.full(len(t_fix), a[1])
+        if len(a) > 2 and tilt is not None:
+            tilt = np.asarray(tilt, float)
+            r, q = np.interp(t_fix, t_pose, tilt[:, 0]), np.interp(t_fix, t_pose, tilt[:, 1])
+            z = a[1] * np.sin(r) + a[2] * np.cos(r)
+            ax, ay = a[0] * np.cos(q) + z * np.sin(q), a[1] * np.cos(r) - a[2] * np.sin(r)
         c, s = np.cos(th), np.sin(th)
-        p += np.column_stack([c * a[0] - s * a[1], s * a[0] + c * a[1]])
+        p += np.column_stack([c * ax - s * ay, s * ax + c * ay])
     return p, on
 
 
@@ -265,12 +292,16 @@ def _correlation_time(r: np.ndarray) -> float:
 def align_path(t_pose: np.ndarray, xy_local: np.ndarray, fixes: Sequence[Fix],
                crs: str | int | CRS | None = None, *, theta_local: np.ndarray | None = None,
                lever_arm_m: Sequence[float] | None = None, params: GnssParams = GnssParams(),
+               latency_s: float | None = 0.0, tilt: np.ndarray | None = None
                ) -> tuple[GnssAlignment | None, str]:
     """Steps 1–3: the rigid SE(2) transform local → grid that matches the path to the fixes.
 
     ``t_pose`` (n,) s increasing, ``xy_local`` (n, 2) m, ``theta_local`` (n,) rad (needed only with
-    ``lever_arm_m`` = antenna (forward, left) m in the vehicle frame); ``crs`` None = the UTM zone
-    of the fixes' median position. Returns ``(alignment, "")`` or ``(None, reason)``.
+    ``lever_arm_m`` = antenna (forward, left[, up]) m in the vehicle frame; ``tilt`` (n, 2) the
+    poses' roll and pitch, rad, for an arm with a height); ``crs`` None = the UTM zone
+    of the fixes' median position; ``latency_s``: the fixes are stamped this much after the
+    path's clock (None = estimate it, 0 when the data cannot tell). Returns ``(alignment, "")``
+    or ``(None, reason)``.
     """
     fixes = list(fixes)
     if not fixes:
@@ -286,13 +317,71 @@ def align_path(t_pose: np.ndarray, xy_local: np.ndarray, fixes: Sequence[Fix],
         crs = parse_crs(crs)
     E, N, sd, usable = fixes_to_grid(fixes, crs)
     return _solve(t_fix, np.column_stack([E, N]), sd, usable, _srs(crs),
-                  t_pose, xy_local, theta_local, lever_arm_m, params)
+                  t_pose, xy_local, theta_local, lever_arm_m, params, latency_s, tilt)
 
 
-def _solve(t_fix, q_all, sd, usable, srs, t_pose, xy_local, theta_local, lever_arm_m, params):
-    """The fit on fixes already in grid metres (shared by align_path and GnssFusion)."""
+def _robust_fit(p, qc, s, t, params, T=None, jump=None):
+    """Steps 3b–3d on matched points: gross errors, the initial guess, then jumps and the robust
+    refit until the jumps settle. Returns ``(T, w, jump, "")`` or ``(None, None, None, reason)``."""
+    n = len(p)
+    if T is None:
+        reach = np.hypot(*(p - np.median(p, axis=0)).T).max() + params.gross_m
+        jump = np.hypot(*qc.T) > reach
+        if (~jump).sum() < params.min_fixes:
+            return None, None, None, (f"{int(jump.sum())} of {n} GNSS fixes are more than {reach:.0f} m "
+                                      f"from the others, {params.min_fixes} consistent ones needed")
+        T = kabsch(p[~jump], qc[~jump], (1.0 / s ** 2)[~jump])
+    w0 = 1.0 / s ** 2
+    for _ in range(6):
+        jump_new = detect_jumps(t, qc - apply(T, p), s, params, jump)
+        if (~jump_new).sum() < params.min_fixes:
+            return None, None, None, (f"{int((~jump_new).sum())} of {n} GNSS fixes are not multipath "
+                                      f"jumps, {params.min_fixes} needed")
+        converged = np.array_equal(jump_new, jump)
+        jump = jump_new
+        T, w = _irls(p, qc, w0 * ~jump, T, params)
+        if converged:
+            break
+    return T, w, jump, ""
+
+
+def _running_mean(t: np.ndarray, x: np.ndarray, w: np.ndarray, window_s: float) -> np.ndarray:
+    """The w-weighted mean of x (n, k) over ±window_s/2 of each time (t increasing)."""
+    cw = np.concatenate([[0.0], np.cumsum(w)])
+    cx = np.vstack([np.zeros(x.shape[1]), np.cumsum(w[:, None] * x, axis=0)])
+    lo = np.searchsorted(t, t - window_s / 2, side="left")
+    hi = np.searchsorted(t, t + window_s / 2, side="right")
+    return (cx[hi] - cx[lo]) / np.maximum(cw[hi] - cw[lo], 1e-12)[:, None]
+
+
+def _latency_step(r: np.ndarray, g: np.ndarray, w: np.ndarray, t: np.ndarray, params: GnssParams
+                  ) -> tuple[float, float]:
+    """One Gauss–Newton step of the latency: residuals r (n, 2) ≈ δτ·g with g = −(the antenna's
+    grid velocity), both high-passed (minus their running mean over ``latency_window_s``: the
+    slow DGPS bias does not follow the speed's turns and changes, τ·v does), weighted by the
+    robust fit's weights. Returns (δτ, σ): σ from the scatter of the per-fix scores, inflated
+    for their autocorrelation (the bias left after the high-pass is not white)."""
+    a = r - _running_mean(t, r, w, params.latency_window_s)
+    b = g - _running_mean(t, g, w, params.latency_window_s)
+    info = float(w @ (b ** 2).sum(axis=1))
+    if not info > 0:
+        return 0.0, np.inf
+    d = float(w @ (a * b).sum(axis=1)) / info
+    z = w * ((a - d * b) * b).sum(axis=1)
+    sd = np.sqrt(float(z @ z) * _correlation_time(z[w > 0, None])) / info
+    return d, sd
+
+
+def _solve(t_fix, q_all, sd, usable, srs, t_pose, xy_local, theta_local, lever_arm_m, params,
+           latency_s=0.0, tilt=None):
+    """The fit on fixes already in grid metres (shared by align_path and GnssFusion); with
+    ``latency_s`` None the latency is estimated too (module docstring)."""
     n_fix = len(t_fix)
-    p_all, on = antenna_path(t_pose, xy_local, theta_local, lever_arm_m, t_fix, params.max_pose_gap_s)
+    tau = 0.0 if latency_s is None else float(latency_s)
+    path = lambda tt: antenna_path(t_pose, xy_local, theta_local, lever_arm_m, tt, params.max_pose_gap_s, tilt)
+    p_all, on = path(t_fix - tau)
+    if latency_s is None:  # fixes whose path stays known over every latency tried
+        on &= path(t_fix - params.max_latency_s)[1] & path(t_fix + params.max_latency_s)[1]
     use = usable & on
     idx = np.flatnonzero(use)
     idx = idx[np.argsort(t_fix[idx], kind="stable")]
@@ -306,25 +395,40 @@ def _solve(t_fix, q_all, sd, usable, srs, t_pose, xy_local, theta_local, lever_a
                       f"(< {params.min_spread_m} m): too short to fix the heading")
     q0 = np.median(q, axis=0)                         # centre the grid for conditioning
     qc = q - q0
-    # 3b: gross errors (a rigid map keeps distances to the median), then a heading-free
-    # initial guess: weighted Kabsch on all the other fixes
-    reach = np.hypot(*(p - np.median(p, axis=0)).T).max() + params.gross_m
-    jump = np.hypot(*qc.T) > reach
-    if (~jump).sum() < params.min_fixes:
-        return None, (f"{int(jump.sum())} of {len(idx)} GNSS fixes are more than {reach:.0f} m "
-                      f"from the others, {params.min_fixes} consistent ones needed")
-    w0 = 1.0 / s ** 2
-    T = kabsch(p[~jump], qc[~jump], w0[~jump])
-    for _ in range(6):                                # 3c–3d: jumps, then robust refit
-        jump_new = detect_jumps(t, qc - apply(T, p), s, params, jump)
-        if (~jump_new).sum() < params.min_fixes:
-            return None, (f"{int((~jump_new).sum())} of {len(idx)} GNSS fixes are not multipath "
-                          f"jumps, {params.min_fixes} needed")
-        converged = np.array_equal(jump_new, jump)
-        jump = jump_new
-        T, w = _irls(p, qc, w0 * ~jump, T, params)
-        if converged:
-            break
+    T, w, jump, why = _robust_fit(p, qc, s, t, params)
+    if T is None:
+        return None, why
+    est, est_sd, note = None, None, "given"
+    if latency_s is None:                             # 3f: the latency, Gauss–Newton
+        h = 0.1
+        T0, w0_, jump0 = T, w, jump
+        for _ in range(8):
+            v = (path(t - tau + h)[0] - path(t - tau - h)[0]) / (2 * h)
+            d, est_sd = _latency_step(qc - apply(T, p), -v @ T[:2, :2].T, w, t, params)
+            if not np.isfinite(est_sd):
+                break
+            tau += d
+            if abs(tau) > 2 * params.max_latency_s:
+                break
+            p = path(t - tau)[0]
+            T, w, jump, why = _robust_fit(p, qc, s, t, params, T, jump)
+            if T is None or abs(d) < 1e-4:
+                break
+        est = tau
+        if T is None or not np.isfinite(est_sd) or abs(tau) > params.max_latency_s \
+                or est_sd > params.max_latency_sd_s:
+            if not np.isfinite(est_sd) or est_sd is None:
+                note = "0 used: the path does not move enough under the fixes to tell their latency"
+                est, est_sd = None, None
+            elif abs(tau) > params.max_latency_s:
+                note = f"0 used: the estimate {tau:+.3f} s is beyond ±{params.max_latency_s} s"
+            else:
+                note = f"0 used: the estimate's σ {est_sd:.3f} s > {params.max_latency_sd_s} s"
+            tau, T, w, jump = 0.0, T0, w0_, jump0
+            p = path(t)[0]
+        else:
+            note = "estimated"
+        p_all = path(t_fix - tau)[0]
     r = qc - apply(T, p)
     cov, c = _covariance(p[~jump], r[~jump], w[~jump], t[~jump], T)
     sd_heading = float(np.degrees(np.sqrt(cov[0, 0])))
@@ -341,7 +445,9 @@ def _solve(t_fix, q_all, sd, usable, srs, t_pose, xy_local, theta_local, lever_a
         rms_m=float(np.sqrt((r[~jump] ** 2).sum(axis=1).mean())),
         sd_pos_m=float(np.sqrt((cov[1, 1] + cov[2, 2]) / 2)), sd_heading_deg=sd_heading,
         cov=cov, centroid_local=c, t_fix=t_fix, residual=residual, inlier=inlier,
-        outlier=outlier), ""
+        outlier=outlier, latency_s=tau, latency_estimate_s=est,
+        latency_sd_s=None if est_sd is None or not np.isfinite(est_sd) else float(est_sd),
+        latency_note=note), ""
 
 
 # ----------------------------------------------------------------------------- 4. real time

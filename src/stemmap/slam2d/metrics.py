@@ -47,8 +47,8 @@ def evaluate_run(out_dir, sim_dir, near_m: float = 15.0, match_m: float = 0.5) -
     est = _table(out_dir / "trajectory.csv")
     tru = _table(sim_dir / "truth_trajectory.csv")
     # the truth at the scans' times
-    ti = np.searchsorted(tru["t"], est["t"] - 1e-6)
-    ti = np.clip(ti, 0, len(tru["t"]) - 1)
+    ti = np.clip(np.searchsorted(tru["t"], est["t"]), 1, len(tru["t"]) - 1)
+    ti -= np.abs(tru["t"][ti - 1] - est["t"]) <= np.abs(tru["t"][ti] - est["t"])  # the nearest
     ok = np.abs(tru["t"][ti] - est["t"]) < 1e-3
     P = np.column_stack([est["x"], est["y"]])[ok]
     Q = np.column_stack([tru["x"], tru["y"]])[ti[ok]]
