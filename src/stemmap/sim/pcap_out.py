@@ -119,6 +119,8 @@ class PcapWriter:
 
     def __init__(self, path: str | Path, sensor: VLP16, clock_start: float, position: bool = True,
                  latency_s: float = 2e-4, device_offset_s: float = 0.0):
+        if getattr(sensor, "model", None) != "vlp16":
+            raise StemmapError(f"pcap writes a Velodyne VLP-16 capture, not one of a {getattr(sensor, 'model', sensor)}")
         self.path = Path(path)
         self.sensor, self.clock_start, self.latency_s = sensor, float(clock_start), float(latency_s)
         self.device_offset_s = float(device_offset_s)

@@ -29,6 +29,7 @@ Points come out in the SENSOR frame at their own firing time (not de-skewed), in
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -44,9 +45,25 @@ LASER_OF_RING = np.argsort(RING_OF_LASER)
 FIRING_DT_S = 2.304e-6  # between two lasers of one firing
 
 
+def check_spinning(sensor) -> None:
+    """The options every spinning lidar of the simulator shares, validated."""
+    if not 0.05 <= sensor.azimuth_step_deg <= 5:
+        raise StemmapError("azimuth_step_deg must be within 0.05–5 degrees")
+    if not 1 <= sensor.rate_hz <= 30:
+        raise StemmapError("rate_hz must be within 1–30 Hz")
+    if sensor.max_range_m <= sensor.min_range_m:
+        raise StemmapError("max_range_m must exceed min_range_m")
+    if sensor.noise_m < 0 or sensor.divergence_mrad < 0:
+        raise StemmapError("noise_m and divergence_mrad must be >= 0")
+
+
 @dataclass
 class VLP16:
-    """Settings of the VLP-16 model; every field has a default and a unit."""
+    """Settings of the VLP-16 model; every field has a default and a unit. The scan pattern is
+    the sensor's (``pattern``, ``emission_order``): :func:`sweep` casts any sensor that has them
+    (:mod:`.lidar`'s Ouster too)."""
+    model: ClassVar[str] = "vlp16"
+    n_beams: ClassVar[int] = 16
     azimuth_step_deg: float = 0.2    # between firings, degrees (0.2 at 10 Hz = the real sensor)
     rate_hz: float = 10.0            # turns per second
     max_range_m: float = 100.0       # farthest return, m
@@ -61,14 +78,7 @@ class VLP16:
     start_azimuth_deg: float = 180.0  # azimuth of a sweep's first firing (sensor frame), degrees
 
     def __post_init__(self):
-        if not 0.05 <= self.azimuth_step_deg <= 5:
-            raise StemmapError("azimuth_step_deg must be within 0.05–5 degrees")
-        if not 1 <= self.rate_hz <= 30:
-            raise StemmapError("rate_hz must be within 1–30 Hz")
-        if self.max_range_m <= self.min_range_m:
-            raise StemmapError("max_range_m must exceed min_range_m")
-        if self.noise_m < 0 or self.divergence_mrad < 0:
-            raise StemmapError("noise_m and divergence_mrad must be >= 0")
+        check_spinning(self)
 
     @property
     def n_firings(self) -> int:
@@ -78,10 +88,22 @@ class VLP16:
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
 
+    def pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One sweep: beam directions (n_firings, 16, 3) in the sensor frame and their times (s
+        from the sweep's first firing), columns by ring; and the firings' start times."""
+        return _vlp16_pattern(self)
 
-def firing_pattern(sensor: VLP16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One sweep: beam directions (n_firings, 16, 3) in the sensor frame and their times (s from
-    the sweep's first firing), columns by ring; and the firings' start times (n_firings,)."""
+    def emission_order(self) -> np.ndarray:
+        return emission_order(self.n_firings)
+
+
+def firing_pattern(sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One sweep of ``sensor``: beam directions (n_firings, n_beams, 3) in the sensor frame and
+    their times (s from the sweep's first firing), columns by ring; the firings' start times."""
+    return sensor.pattern()
+
+
+def _vlp16_pattern(sensor: VLP16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = sensor.n_firings
     t_fire = np.arange(n) * (sensor.period_s / n)
     tau = t_fire[:, None] + LASER_OF_RING[None, :] * FIRING_DT_S
@@ -104,6 +126,7 @@ class Sweep:
     intensity: np.ndarray  # float32, calibrated reflectivity 0–100
     ring: np.ndarray       # uint16
     time: np.ndarray       # float64, s from the sweep's first firing
+    range_m: np.ndarray    # float64, the measured range (noise, resolution), m
     firing: np.ndarray     # index of the firing (pose) of each point
     world: np.ndarray      # (N,3) float64, the point in the world frame
     kind: np.ndarray       # raycast kind of the (dominant) surface
@@ -280,15 +303,15 @@ class MovingCaster:
         return t, kind, obj, cosi, u, t_ground
 
 
-def sweep(index: SceneIndex, p_fire: np.ndarray, R_fire: np.ndarray, sensor: VLP16,
+def sweep(index: SceneIndex, p_fire: np.ndarray, R_fire: np.ndarray, sensor,
           rng: np.random.Generator) -> Sweep:
     """Scan one sweep fired from the poses ``p_fire`` (n_firings, 3) and ``R_fire`` (n_firings,
     3, 3) (sensor → world, at each firing's time)."""
     r_cast, r_sub, r_noise, r_int = rng.spawn(4)
     dirs_s, tau, _ = firing_pattern(sensor)
-    n_az = len(dirs_s)
+    n_az, nb = dirs_s.shape[:2]
     dirs_w = np.einsum("jab,jrb->jra", R_fire, dirs_s).reshape(-1, 3)
-    firing = np.repeat(np.arange(n_az), 16)
+    firing = np.repeat(np.arange(n_az), nb)
     per_block = max(1, int(round(sensor.block_deg / sensor.azimuth_step_deg)))
     mc = MovingCaster(index, p_fire, np.arange(n_az) // per_block, sensor.max_range_m)
     el = np.arcsin(np.clip(dirs_w[:, 2], -1, 1))
@@ -303,12 +326,12 @@ def sweep(index: SceneIndex, p_fire: np.ndarray, R_fire: np.ndarray, sensor: VLP
     k = sensor.sub_rays
     if k > 1 and sensor.divergence_mrad > 0:
         jump = max(0.05, 6 * sensor.noise_m)
-        e = edge_beams(Hits(rng_t, kind, obj, cosi), n_az, 16, jump)
+        e = edge_beams(Hits(rng_t, kind, obj, cosi), n_az, nb, jump)
         if len(e):
             sigma = sensor.divergence_mrad * 1e-3 / 4  # 1/e² radius = div/2 = 2σ
             sub = footprint_rays(dirs_w[e], k, sigma, r_sub)
             # objects met by each edge beam and its neighbours along the sweep and across rings
-            ident = np.where(kind == NONE, 0, kind.astype(np.int64) << 32 | obj.astype(np.int64)).reshape(n_az, 16)
+            ident = np.where(kind == NONE, 0, kind.astype(np.int64) << 32 | obj.astype(np.int64)).reshape(n_az, nb)
             near = np.stack([ident, np.roll(ident, 1, 0), np.roll(ident, -1, 0),
                              np.pad(ident[:, 1:], ((0, 0), (0, 1))), np.pad(ident[:, :-1], ((0, 0), (1, 0)))], -1)
             near = near.reshape(-1, 5)[e]
@@ -337,7 +360,7 @@ def sweep(index: SceneIndex, p_fire: np.ndarray, R_fire: np.ndarray, sensor: VLP
     if sensor.resolution_m > 0:
         rm = np.round(rm / sensor.resolution_m) * sensor.resolution_m
     keep = np.isfinite(rng_t) & (rm >= sensor.min_range_m) & (rm <= sensor.max_range_m)
-    keep_idx = emission_order(n_az)
+    keep_idx = sensor.emission_order()
     keep_idx = keep_idx[keep[keep_idx]]
     fj = firing[keep_idx]
     v = rm[keep_idx, None] * u[keep_idx]
@@ -347,8 +370,8 @@ def sweep(index: SceneIndex, p_fire: np.ndarray, R_fire: np.ndarray, sensor: VLP
     kk = kind[keep_idx]
     refl = 100 * REFLECTANCE[kk] * (0.3 + 0.7 * cosi[keep_idx]) * share[keep_idx]
     refl = np.clip(np.round(refl * r_int.lognormal(0.0, 0.1, len(kk))), 0, 255)
-    ring = (keep_idx % 16).astype(np.uint16)
-    return Sweep(xyz.astype(np.float32), refl.astype(np.float32), ring, tau.ravel()[keep_idx], fj,
+    ring = (keep_idx % nb).astype(np.uint16)
+    return Sweep(xyz.astype(np.float32), refl.astype(np.float32), ring, tau.ravel()[keep_idx], rm[keep_idx], fj,
                  p_fire[fj] + v, kk, obj[keep_idx], mixed[keep_idx], len(dirs_w))
 
 
