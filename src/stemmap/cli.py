@@ -204,7 +204,9 @@ def odometry(
         cfg = _config(config)
         res = run_odometry(log, out_dir, cfg, force=force, quiet=quiet, topic=topic, imu_topic=imu_topic)
         out.print(f"{len(res.times)} sweeps, {res.n_map_points:,} map points"
-                  + ("" if res.imu_used else " (no IMU)") + ("" if res.deskewed else " (not de-skewed)"),
+                  + ("" if res.imu_used else " (no IMU)") + ("" if res.deskewed else " (not de-skewed)")
+                  + (f" (IMU mount roll/pitch/yaw {', '.join(f'{v:g}' for v in res.imu_rpy_deg)}° from "
+                     f"{res.imu_rotation_source})" if res.imu_used and res.imu_rotation_source != "none" else ""),
                   highlight=False)
         written = list(res.written)
         if run_inventory:
@@ -237,12 +239,14 @@ def slam2d(
     gnss_topic: Optional[str] = typer.Option(None, "--gnss-topic", help="the NavSatFix topic (default: found by message type; none = a local map)"),
     imu_topic: Optional[str] = typer.Option(None, "--imu-topic", help="the Imu topic (default: found by message type; its gyro guides the odometry)"),
     odometry_method: Optional[str] = typer.Option(None, "--odometry", help="laser odometry: icp (point-to-line ICP; the default), sog (Sum-of-Gaussians correlation) or both (SoG for the basin, then ICP)"),
-    divergence_mrad: Optional[float] = typer.Option(None, "--divergence-mrad", min=0.0, max=50.0, help="the laser beam's full width, which makes trunks look wider, mrad (default 10)"),
+    sensor: Optional[str] = typer.Option(None, "--sensor", help="the laser, for its beam and noise from the datasheet: sick-lms1xx, sick-lms5xx, hokuyo-utm-30lx, velodyne-vlp16, ouster-os0, ouster-os1 or unknown (the default: the beam is estimated from the drive)"),
+    divergence_mrad: Optional[float] = typer.Option(None, "--divergence-mrad", min=0.0, max=50.0, help="the laser beam's full divergence, which makes trunks look wider, mrad (default: the sensor's)"),
     crs: Optional[str] = typer.Option(None, "--crs", help="output CRS for the GNSS frame, e.g. EPSG:32635 (default: the UTM zone of the fixes)"),
     batch_gating: Optional[bool] = typer.Option(None, "--batch-gating/--no-batch-gating", help="associate groups of echoes by their mutual distances where statistical gating fails (default on)"),
     ray_casting: Optional[bool] = typer.Option(None, "--ray-casting/--no-ray-casting", help="remove mapped trees that more beams pass through than hit (default on)"),
     relaxation: Optional[bool] = typer.Option(None, "--relaxation/--no-relaxation", help="relax the map graph when a loop closes and at the end (default on)"),
     use_gnss: Optional[bool] = typer.Option(None, "--use-gnss/--no-gnss", help="match the path to the GNSS fixes for UTM coordinates (default on when the log has fixes)"),
+    time_offset: Optional[list[str]] = typer.Option(None, "--time-offset", metavar="SENSOR=SECONDS", help="a sensor's stamps are this much later than the laser's, s, within ±0.2: gnss=0.07 (the receiver's latency), imu=-0.01; 'auto' = estimated from the data (the default for both); repeat for both"),
     live: bool = typer.Option(False, "--live", help="serve a live view of the scan, the tree map and the path on localhost while they are computed"),
     port: int = typer.Option(8766, "--port", min=0, max=65535, help="with --live: local port (the next free one if taken; 0: any)"),
     force: bool = ForceOpt,
@@ -254,6 +258,9 @@ def slam2d(
         from .slam2d.pipeline import run
         cfg = _config(config)
         s2 = cfg.slam2d
+        if sensor is not None:
+            from .sensors import sensor as lookup
+            s2.sensor = lookup(sensor).name
         for name, value in (("odometry", odometry_method), ("divergence_mrad", divergence_mrad),
                             ("batch_gating", batch_gating), ("ray_casting", ray_casting),
                             ("relaxation", relaxation), ("gnss", use_gnss)):
@@ -261,6 +268,8 @@ def slam2d(
                 if name == "odometry" and value not in ("icp", "sog", "both"):
                     raise StemmapError(f"--odometry {value!r}: choose icp, sog or both")
                 setattr(s2, name, value)
+        for name, value in parse_time_offsets(time_offset or []).items():
+            setattr(s2, f"{name}_time_offset_s", value)
         if crs is not None:
             from .slam2d.gnss import parse_crs
             parse_crs(crs)
@@ -293,6 +302,32 @@ def slam2d(
                   + (f"UTM {g['crs']}" if g else "local frame") + f"; {d['real_time_factor']}× real time", highlight=False)
         _written([Path(p) for p in res["written"]], out_dir)
     _run(body, log_json)
+
+
+TIME_OFFSET_SENSORS = ("gnss", "imu")
+
+
+def parse_time_offsets(values: list[str]) -> dict[str, float | None]:
+    """``--time-offset SENSOR=SECONDS`` values → {sensor: seconds, or None for 'auto'}."""
+    out: dict[str, float | None] = {}
+    for v in values:
+        name, eq, num = v.partition("=")
+        name = name.strip().lower()
+        if not eq or name not in TIME_OFFSET_SENSORS:
+            raise StemmapError(f"--time-offset {v!r}: give SENSOR=SECONDS with SENSOR one of "
+                               f"{', '.join(TIME_OFFSET_SENSORS)}, e.g. gnss=0.07")
+        num = num.strip().lower()
+        if num == "auto":
+            out[name] = None
+            continue
+        try:
+            sec = float(num.removesuffix("s"))
+        except ValueError:
+            raise StemmapError(f"--time-offset {v!r}: {num!r} is not a number of seconds (or 'auto')") from None
+        if not abs(sec) <= 0.2:
+            raise StemmapError(f"--time-offset {v!r}: {sec:g} s is beyond ±0.2 s")
+        out[name] = sec
+    return out
 
 
 @app.command()
@@ -364,6 +399,7 @@ def simulate(
     mortality: Optional[float] = typer.Option(None, "--mortality", help="with --grow: fraction of the trees (plot and surround) that die between the campaigns, 0–0.9 (default 0.2; small trees die first)"),
     ingrowth: Optional[float] = typer.Option(None, "--ingrowth", help="with --grow: new trees (DBH 8–11 cm) between the campaigns as a fraction of the first campaign's trees, 0–1 (default 0.1)"),
     date: Optional[str] = typer.Option(None, "--date", help="tls-slope, tls-flat: survey date YYYY-MM-DD of the (first) campaign, written as the stations' LAS creation date (default with --grow: 2020-06-15; without: today); the second campaign is dated --grow years later"),
+    randomize: bool = typer.Option(False, "--randomize", help="tls-slope, tls-flat, mls-loop, atv-2d: draw the sensor (beam exit width and divergence, spacing, range noise, dropouts), its mounts and clocks (GNSS antenna offset and latency, IMU rotation) and the stand (undergrowth, slope, lean) from realistic ranges, by the seed; options given here win; the draw is written to truth_draw.json"),
     force: bool = ForceOpt,
     quiet: bool = QuietOpt,
     log_json: Optional[Path] = LogOpt,
@@ -429,7 +465,7 @@ def simulate(
         od = OutputDir(out_dir, force)
         try:
             with Steps(quiet) as steps:
-                run(scenario, od.staging, seed=seed, plot=plot, steps=steps, **opts)
+                run(scenario, od.staging, seed=seed, plot=plot, steps=steps, randomize=randomize, **opts)
         except BaseException:
             od.abort()
             raise
@@ -588,6 +624,9 @@ def show_config():
         typer.echo(f"\n[{name}]")
         for fname, f in type(section).model_fields.items():
             v = getattr(section, fname)
+            if v is None:  # unset (TOML has no null): shown commented out
+                typer.echo(f"# {fname} =   # {f.description}".replace("'", '"'))
+                continue
             val = str(v).lower() if isinstance(v, bool) else (list(v) if isinstance(v, tuple) else v)
             typer.echo(f"{fname} = {val!r}  # {f.description}".replace("'", '"'))
 

@@ -114,8 +114,10 @@ class Slam2DConfig(_Section):
     odometry: Literal["icp", "sog", "both"] = Field("icp", description="laser odometry by scan correlation: 'icp' (point-to-line ICP: the least drift on the simulated drives, and the fastest), 'sog' (Sum-of-Gaussians correlation) or 'both' (SoG for the basin, ICP to refine)")
     min_range_m: float = Field(0.5, ge=0, description="returns nearer than this are dropped (the machine itself), m")
     max_range_m: float = Field(40.0, gt=0, description="returns farther than this are dropped (and the scan's own range_max when smaller), m")
-    divergence_mrad: float = Field(10.0, ge=0, description="the laser beam's full width, which makes trunks look wider (SICK LMS1xx ≈ 15, LMS5xx ≈ 5–10), mrad")
-    noise_m: float = Field(0.01, gt=0, description="range noise σ of the laser, m")
+    sensor: str = Field("unknown", description="the laser, for its beam and noise from the datasheet (stemmap.sensors: sick-lms1xx, sick-lms5xx, hokuyo-utm-30lx, velodyne-vlp16, ouster-os0, ouster-os1); 'unknown': the beam's exit width and divergence are estimated from the drive")
+    divergence_mrad: float | None = Field(None, ge=0, description="the laser beam's full divergence, which makes trunks look wider (default: the sensor's; SICK LMS1xx 15, LMS5xx ≈ 4.7), mrad")
+    beam_exit_mm: float | None = Field(None, ge=0, description="the laser beam's width at the window, which makes trunks look wider by about as much (default: the sensor's; SICK LMS1xx ≈ 8), mm")
+    noise_m: float | None = Field(None, gt=0, description="range noise σ of the laser (default: the sensor's, 0.01 for 'unknown'), m")
     jump_m: float = Field(0.15, gt=0, description="a range step beyond this (plus the beam spacing's share) separates two objects, m")
     min_dbh_cm: float = Field(5.0, ge=0, description="smallest trunk diameter taken as a tree, cm")
     max_dbh_cm: float = Field(120.0, gt=0, description="largest trunk diameter taken as a tree, cm")
@@ -138,7 +140,31 @@ class Slam2DConfig(_Section):
     relaxation: bool = Field(True, description="relax the map graph (all keyframe poses and trees, least squares) when a loop closes and at the end")
     loop_age_s: float = Field(30.0, gt=0, description="a loop closes when trees last seen longer ago than this are seen again, s")
     gnss: bool = Field(True, description="match the path to the GNSS fixes for absolute (UTM) coordinates")
-    gnss_lever_arm_m: tuple[float, float] = Field((0.0, 0.0), description="the GNSS antenna in the laser's frame (x ahead, y left), m")
+    gnss_lever_arm_m: tuple[float, float] | tuple[float, float, float] | None = Field(None, description="the GNSS antenna in the laser's frame (x ahead, y left[, z up]; with a height it is tilted with the machine's roll and pitch), m (unset: from the log's /tf_static or /tf, the NavSatFix's frame in the LaserScan's; 0, 0 when the log has none)")
+    gnss_time_offset_s: float | None = Field(None, ge=-0.2, le=0.2, description="the GNSS fixes are stamped this much later than the laser's scans (a receiver's latency: 60–80 ms typically), s; unset = estimated in the fit of the path to the fixes (0 when the drive cannot tell)")
+    imu_time_offset_s: float | None = Field(None, ge=-0.2, le=0.2, description="the IMU's samples are stamped this much later than the laser's scans, s; unset = estimated online by correlating the gyro's yaw rate with the laser odometry's")
+
+
+    @field_validator("sensor")
+    @classmethod
+    def _known_sensor(cls, v: str) -> str:
+        from .errors import StemmapError
+        from .sensors import sensor
+        try:
+            return sensor(v).name
+        except StemmapError as exc:
+            raise ValueError(str(exc)) from None
+
+    def beam(self) -> dict:
+        """The laser's beam and noise: the sensor's datasheet values, overridden by those set
+        here (``divergence_mrad``, ``beam_exit_mm``, ``noise_m``)."""
+        from .sensors import sensor
+        b = sensor(self.sensor)
+        return {"sensor": b.name, "exit_mm": b.exit_mm if self.beam_exit_mm is None else self.beam_exit_mm,
+                "divergence_mrad": b.divergence_mrad if self.divergence_mrad is None else self.divergence_mrad,
+                "noise_m": b.noise_m if self.noise_m is None else self.noise_m,
+                "datasheet": {"exit_mm": b.exit_mm, "divergence_mrad": b.divergence_mrad, "noise_m": b.noise_m,
+                              "spacing_deg": b.spacing_deg, "source": b.source}}
 
 
 class Config(_Section):

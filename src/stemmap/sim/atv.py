@@ -26,14 +26,19 @@ m, ~5 minutes); the driver wanders up to ``lane_wander_m`` off the centre line, 
 lap. The vehicle sits on its wheels: pitch from the ground under the front and rear axles, roll from
 the left and right wheels, smoothed by the suspension, plus vibration growing with speed. The laser
 is ``laser_forward_m`` ahead of the vehicle centre and ``laser_height_m`` above the ground, levelled
-with the chassis (so it tilts with roll and pitch); the IMU is at the laser (identity extrinsic);
-the GNSS antenna ``antenna_height_m`` above the ground, vertically above the laser when the chassis
-is level.
+with the chassis (so it tilts with roll and pitch). The mounts (``/tf_static``: base_link → laser,
+gnss, imu; base_link = the vehicle centre on the ground): the GNSS antenna at ``antenna_offset_m``
+in the laser's frame (on the cabin roof, not above the laser: the true antenna is the laser's pose
+⊕ the offset with the full attitude); the IMU at the laser, rotated by ``imu_rpy_deg`` (roll,
+pitch, yaw of the IMU in the laser's frame, R = Rz Ry Rx), its gyro and accelerometer in its own
+frame.
 
 The log (:class:`~stemmap.io.log2d.LogWriter2D`): ``/scan`` (LaserScan, 25 Hz, :mod:`.laser2d`),
 ``/gnss/fix`` (NavSatFix, 5 Hz, :mod:`.gnss`), ``/imu/data`` (Imu, 100 Hz) as ``log.bag``,
 ``log_ros2/`` and ``csv/``; clock from ``CLOCK_START`` (s). Every scan is taken at one instant
-(no motion within the 20 ms of a sweep).
+(no motion within the 20 ms of a sweep). Stamps are late as on real hardware: a fix by
+``gnss_latency_s`` (70 ms) after its epoch, a scan by ``scan_stamp_offset_s`` (20 ms: the end of
+the sweep plus the driver), an IMU sample by ``imu_time_offset_s`` (0).
 
 The truth (world frame and UTM; times on the log's clock):
 
@@ -56,7 +61,7 @@ Cost: the whole drive (~8 000 scans) takes ~25–45 s on one core, most of it th
 
 Left out: motion within a sweep, intensity (remission) values, the machine's own crane and cab in
 the field of view, snow, rain and dust, GNSS antenna lever-arm calibration errors, IMU scale
-factors and the clock offsets between the sensors.
+factors.
 """
 from __future__ import annotations
 
@@ -74,6 +79,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import StemmapError
 from ..io.atomic import atomic_path, write_text
 from ..io.log2d import FORMATS, OUT_NAMES, LogWriter2D, Scan
+from ..io.tf import rpy_deg
 from ..progress import no_step
 from .gnss import DGPSModel, make_fixes, simulate_dgps, wgs84_to_utm
 from .laser2d import (BOULDER, KIND_NAMES, SAPLING, SHRUB, STUMP, TRUNK, LaserSensor, Obstacles, cast_scan,
@@ -113,11 +119,15 @@ class ATVOptions:
     vibration_deg: float = 0.3           # σ of the chassis vibration (roll, pitch) at 2 m/s, degrees
     laser_height_m: float = 1.3          # laser above the ground, m
     laser_forward_m: float = 1.5         # laser ahead of the vehicle centre, m
-    antenna_height_m: float = 2.8        # GNSS antenna above the ground, m
+    antenna_height_m: float | None = None  # GNSS antenna above the ground when level (None: laser_height_m + the offset's z; given: sets the offset's z), m
+    antenna_offset_m: tuple[float, float, float] = (-1.2, 0.3, 1.5)  # GNSS antenna in the laser's frame (x ahead, y left, z up), m
+    imu_rpy_deg: tuple[float, float, float] = (180.0, 0.0, 90.0)   # the IMU's roll, pitch, yaw in the laser's frame (R = Rz Ry Rx), degrees
     rate_hz: float = 25.0                # laser scans per second
     max_range_m: float = 40.0
     noise_m: float = 0.01                # range noise σ, m
-    beam_width_mrad: float = 10.0        # full width of the laser footprint, mrad
+    beam_width_mrad: float = 10.0        # full divergence of the laser footprint, mrad
+    beam_exit_mm: float = 0.0            # width of the beam at the laser's window, mm
+    resolution_deg: float = 0.5          # the laser's beam step, degrees
     sub_rays: int = 7                    # rays across the footprint
     dropout: float = 0.015               # chance of a beam giving no return
     saplings_per_ha: float = 250.0
@@ -134,6 +144,9 @@ class ATVOptions:
     gyro_noise_rad_s: float = 0.002      # white noise per sample, rad/s
     accel_bias_m_s2: float = 0.05        # σ of the constant accelerometer bias per axis, m/s²
     accel_noise_m_s2: float = 0.05       # white noise per sample, m/s²
+    gnss_latency_s: float = 0.07         # fixes are stamped this much after their epoch, s
+    scan_stamp_offset_s: float = 0.02    # scans are stamped this much after their instant (end of sweep + driver), s
+    imu_time_offset_s: float = 0.0       # IMU samples are stamped this much after their instant, s
     formats: tuple = FORMATS             # log formats: ros1 (log.bag), ros2 (log_ros2/), csv (csv/)
 
     def __post_init__(self):
@@ -152,12 +165,27 @@ class ATVOptions:
             raise StemmapError("speeds must satisfy 0 < min_speed_m_s <= max_speed_m_s <= 5 m/s")
         if self.max_accel_m_s2 <= 0 or self.lateral_accel_m_s2 <= 0:
             raise StemmapError("max_accel_m_s2 and lateral_accel_m_s2 must be > 0")
-        if not 0.3 <= self.laser_height_m <= 4 or self.antenna_height_m <= 0:
-            raise StemmapError("laser_height_m must be within 0.3–4 m and antenna_height_m > 0")
+        for name, lim in (("antenna_offset_m", 10.0), ("imu_rpy_deg", 360.0)):
+            v = getattr(self, name)
+            try:
+                v = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                v = ()
+            if len(v) != 3 or not all(np.isfinite(v)) or max(map(abs, v)) > lim:
+                raise StemmapError(f"{name} must be three numbers within ±{lim:g}")
+            setattr(self, name, v)
+        if self.antenna_height_m is not None:
+            self.antenna_offset_m = (*self.antenna_offset_m[:2], float(self.antenna_height_m) - self.laser_height_m)
+        if not 0.3 <= self.laser_height_m <= 4 or self.laser_height_m + self.antenna_offset_m[2] <= 0:
+            raise StemmapError("laser_height_m must be within 0.3–4 m and the antenna above the ground "
+                               "(antenna_height_m > 0, laser_height_m + antenna_offset_m z > 0)")
         if self.imu_rate_hz <= 0 or self.gnss_rate_hz <= 0 or self.rate_hz <= 0:
             raise StemmapError("rate_hz, imu_rate_hz and gnss_rate_hz must be > 0")
         if self.road_clear_m < 0 or self.n_stops < 0:
             raise StemmapError("road_clear_m and n_stops must be >= 0")
+        for name in ("gnss_latency_s", "scan_stamp_offset_s", "imu_time_offset_s"):
+            if not abs(getattr(self, name)) <= 0.5:
+                raise StemmapError(f"{name} must be within ±0.5 s, got {getattr(self, name)}")
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats:
             raise StemmapError(f"formats must be some of {', '.join(FORMATS)}")
@@ -165,13 +193,25 @@ class ATVOptions:
 
     def sensor(self) -> LaserSensor:
         return LaserSensor(rate_hz=self.rate_hz, max_range_m=self.max_range_m, noise_m=self.noise_m,
-                           beam_width_mrad=self.beam_width_mrad, sub_rays=self.sub_rays,
+                           beam_width_mrad=self.beam_width_mrad, beam_exit_mm=self.beam_exit_mm,
+                           resolution_deg=self.resolution_deg, sub_rays=self.sub_rays,
                            min_sub_hits=min(2, self.sub_rays), dropout=self.dropout)
 
     def dgps(self) -> DGPSModel:
         return DGPSModel(rate_hz=self.gnss_rate_hz, bias_m=self.gnss_bias_m, white_m=self.gnss_white_m,
                          jumps_per_min=self.gnss_jumps_per_min, outages_per_min=self.gnss_outages_per_min,
-                         antenna_height_m=self.antenna_height_m)
+                         antenna_height_m=self.laser_height_m + self.antenna_offset_m[2])
+
+    def mounts(self) -> dict[str, np.ndarray]:
+        """The sensors' 4×4 poses in base_link (the vehicle centre on the ground, x ahead, z up)."""
+        from ..io.tf import pose
+        laser = pose((self.laser_forward_m, 0.0, self.laser_height_m))
+        return {"laser": laser, "gnss": laser @ pose(self.antenna_offset_m), "imu": laser @ pose(rpy=self.imu_rpy_deg)}
+
+    def imu_rotation(self) -> np.ndarray:
+        """R laser ← IMU (3×3)."""
+        r, p, y = self.imu_rpy_deg
+        return Rotation.from_euler("ZYX", [y, p, r], degrees=True).as_matrix()
 
 
 def option_names() -> list[str]:
@@ -530,15 +570,16 @@ def make_drive(rng: np.random.Generator, road: np.ndarray, ground: Ground, opt: 
     Rv = Rotation.from_euler("ZYX", ypr).as_matrix()
     base = np.column_stack([c, z_c + bounce])
     xyz = base + Rv @ np.array([opt.laser_forward_m, 0.0, opt.laser_height_m])
-    antenna = base + Rv @ np.array([opt.laser_forward_m, 0.0, opt.antenna_height_m])
+    antenna = xyz + Rv @ np.array(opt.antenna_offset_m)
     lap_times = np.array([t[min(np.searchsorted(s, k * L - 1e-6), n - 1)] for k in range(1, opt.laps + 1)])
     return Drive(t, xyz, ypr, speed, s, antenna, L, lap_times)
 
 
 def imu_samples(rng: np.random.Generator, drive: Drive, opt: ATVOptions) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Gyro (rad/s) and accelerometer (m/s², gravity included) in the laser/IMU frame at every
+    """Gyro (rad/s) and accelerometer (m/s², gravity included) in the IMU's frame at every
     drive sample: the true rates from the Euler-angle derivatives, the specific force
-    ``Rᵀ (a + g)`` from the positions; constant biases and white noise added."""
+    ``Rᵀ (a + g)`` from the positions (the IMU sits at the laser), both turned from the laser's
+    frame into the IMU's by ``imu_rpy_deg``; constant biases and white noise added."""
     dt = 1.0 / opt.imu_rate_hz
     yaw, pitch, roll = drive.ypr.T
     dy, dp, dr = (np.gradient(v, dt) for v in (yaw, pitch, roll))
@@ -548,6 +589,8 @@ def imu_samples(rng: np.random.Generator, drive: Drive, opt: ATVOptions) -> tupl
     acc_w = np.gradient(np.gradient(drive.xyz, dt, axis=0), dt, axis=0) + np.array([0.0, 0.0, GRAVITY])
     R = Rotation.from_euler("ZYX", drive.ypr).as_matrix()
     f = np.einsum("iba,ib->ia", R, acc_w)
+    R_li = opt.imu_rotation()
+    omega, f = omega @ R_li, f @ R_li  # v_imu = R_liᵀ v_laser, row by row
     b_g = rng.normal(0, opt.gyro_bias_rad_s, 3)
     b_a = rng.normal(0, opt.accel_bias_m_s2, 3)
     n = len(drive.t)
@@ -610,7 +653,8 @@ def run_atv(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         ant = np.column_stack([np.interp(t_gnss, drive.t, drive.antenna[:, k]) for k in range(3)])
         track = simulate_dgps(r_gnss, t_gnss, canopy_density(stand.trees, ant[:, :2]), opt.dgps())
         ant_utm = ant[:, :2] + [E0, N0]
-        fixes = make_fixes(track, ant_utm, ant[:, 2] + opt.dgps().altitude_m, EPSG, r_fix, CLOCK_START)
+        fixes = make_fixes(track, ant_utm, ant[:, 2] + opt.dgps().altitude_m, EPSG, r_fix, CLOCK_START,
+                           latency_s=opt.gnss_latency_s)
         # laser poses at the scans (interpolated from the drive)
         yprs = np.column_stack([np.interp(t_scan, drive.t, drive.ypr[:, k]) for k in range(3)])
         pos = np.column_stack([np.interp(t_scan, drive.t, drive.xyz[:, k]) for k in range(3)])
@@ -623,24 +667,26 @@ def run_atv(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     t_laser = 0.0
     with LogWriter2D(out, formats=opt.formats) as log, \
             step(f"Scanning {n_scans} scans", total=n_scans) as advance:
+        log.tf_static([("base_link", k, M) for k, M in opt.mounts().items()], CLOCK_START)
         for k in range(n_scans):  # loop over scans (7 500 for the whole drive)
             tk = t_scan[k]
-            while i_imu < n_imu and drive.t[i_imu] <= tk:
-                log.imu(CLOCK_START + drive.t[i_imu], gyro[i_imu], acc[i_imu])
+            stamp = CLOCK_START + tk + opt.scan_stamp_offset_s  # the messages in the order of their stamps
+            while i_imu < n_imu and CLOCK_START + drive.t[i_imu] + opt.imu_time_offset_s <= stamp:
+                log.imu(CLOCK_START + drive.t[i_imu] + opt.imu_time_offset_s, gyro[i_imu], acc[i_imu])
                 i_imu += 1
-            while i_fix < len(fixes) and fixes[i_fix].t <= CLOCK_START + tk:
+            while i_fix < len(fixes) and fixes[i_fix].t <= stamp:
                 log.fix(fixes[i_fix])
                 i_fix += 1
             t0 = time.perf_counter()
             ret = cast_scan(stand.obstacles, ground, pos[k], R_scan[k], sensor, r_scan, dirs)
             t_laser += time.perf_counter() - t0
             kinds[k], objs[k] = ret.kind, ret.obj
-            log.scan(Scan(CLOCK_START + tk, sensor.angle_min, sensor.angle_increment, ret.ranges,
+            log.scan(Scan(stamp, sensor.angle_min, sensor.angle_increment, ret.ranges,
                           sensor.min_range_m, sensor.max_range_m, 1.0 / sensor.rate_hz))
             if k % 25 == 0:
                 advance(25 if k + 25 <= n_scans else n_scans - k)
         while i_imu < n_imu:
-            log.imu(CLOCK_START + drive.t[i_imu], gyro[i_imu], acc[i_imu])
+            log.imu(CLOCK_START + drive.t[i_imu] + opt.imu_time_offset_s, gyro[i_imu], acc[i_imu])
             i_imu += 1
         while i_fix < len(fixes):
             log.fix(fixes[i_fix])
@@ -686,9 +732,10 @@ def write_atv_truth(out: Path, opt: ATVOptions, seed: int, stand: ATVStand, driv
         [[*r, float(m), int(i)] for r, m, i in zip(zip(*ds.values()), distance_to_polyline(dxy, path), d_in)]))
     speed = np.interp(t_scan, drive.t, drive.speed)
     write_text(out / "truth_trajectory.csv", _csv(
-        ["t", "x", "y", "yaw_deg", "roll_deg", "pitch_deg", "x_utm", "y_utm", "speed_m_s", "z"],
-        [[CLOCK_START + float(t), float(p[0]), float(p[1]), float(np.degrees(a[0])), float(np.degrees(a[2])),
-          float(np.degrees(a[1])), float(p[0] + E0), float(p[1] + N0), float(v), float(p[2])]
+        ["t", "x", "y", "yaw_deg", "roll_deg", "pitch_deg", "x_utm", "y_utm", "speed_m_s", "z", "t_true"],
+        [[CLOCK_START + opt.scan_stamp_offset_s + float(t), float(p[0]), float(p[1]), float(np.degrees(a[0])),
+          float(np.degrees(a[2])), float(np.degrees(a[1])), float(p[0] + E0), float(p[1] + N0), float(v), float(p[2]),
+          CLOCK_START + float(t)]
          for t, p, a, v in zip(t_scan, pos, yprs, speed)]))
     err = np.where(track.outage[:, None], np.nan, track.error_en)
     write_text(out / "truth_gnss.csv", _csv(
@@ -698,7 +745,7 @@ def write_atv_truth(out: Path, opt: ATVOptions, seed: int, stand: ATVStand, driv
          for t, u, e, j, o, m, s in zip(track.t, ant_utm, err, track.jump, track.outage, track.emitted, track.sigma_m)]))
     with atomic_path(out / "truth_beams.npz") as tmp:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, t=CLOCK_START + t_scan, kind=kinds, obj=objs)
+            np.savez_compressed(f, t=CLOCK_START + opt.scan_stamp_offset_s + t_scan, kind=kinds, obj=objs)
     good = ~track.outage
     rmse = float(np.sqrt(np.mean(np.sum(track.error_en[good] ** 2, axis=1)))) if good.any() else float("nan")
     kinds_d = np.asarray(ds["kind"], object)
@@ -713,8 +760,12 @@ def write_atv_truth(out: Path, opt: ATVOptions, seed: int, stand: ATVStand, driv
                    "laser": "x ahead, y left, z up; on the chassis, tilts with roll and pitch",
                    "attitude": "R = Rz(yaw) Ry(pitch) Rx(roll), laser → world; positive pitch = nose down, "
                                "positive roll = left side up",
-                   "imu": "= laser (identity extrinsic)",
-                   "gnss_antenna_in_laser_m": [0.0, 0.0, opt.antenna_height_m - opt.laser_height_m]},
+                   "imu": "at the laser, rotated by imu_rpy_deg (R laser ← imu = Rz(yaw) Ry(pitch) Rx(roll))",
+                   "gnss_antenna_in_laser_m": list(opt.antenna_offset_m),
+                   "imu_rpy_deg_in_laser": list(opt.imu_rpy_deg),
+                   "tf_static": {k: {"parent": "base_link", "xyz_m": [round(float(v), 9) for v in M[:3, 3]],
+                                     "rpy_deg": [round(v, 9) for v in rpy_deg(M)]}
+                                 for k, M in opt.mounts().items()}},
         "laser_mount": {"height_m": opt.laser_height_m, "forward_of_vehicle_centre_m": opt.laser_forward_m},
         "sensor": asdict(sensor), "n_beams": sensor.n_beams,
         "gnss": {**asdict(opt.dgps()), "bias_tau_s_drawn": track.tau_s, "raw_rmse_m": rmse,
@@ -722,6 +773,12 @@ def write_atv_truth(out: Path, opt: ATVOptions, seed: int, stand: ATVStand, driv
                  "n_fix_messages": int(track.emitted.sum())},
         "imu": {"rate_hz": opt.imu_rate_hz, "gravity_m_s2": GRAVITY, "gyro_noise_rad_s": opt.gyro_noise_rad_s,
                 "accel_noise_m_s2": opt.accel_noise_m_s2, **imu_bias},
+        "timing": {"gnss_latency_s": opt.gnss_latency_s, "scan_stamp_offset_s": opt.scan_stamp_offset_s,
+                   "imu_time_offset_s": opt.imu_time_offset_s,
+                   "gnss_latency_to_laser_s": round(opt.gnss_latency_s - opt.scan_stamp_offset_s, 6),
+                   "imu_offset_to_laser_s": round(opt.imu_time_offset_s - opt.scan_stamp_offset_s, 6),
+                   "note": "stamp = instant + offset; truth_trajectory.csv t = the scan's stamp, t_true its "
+                           "instant; truth_gnss.csv t = the epoch"},
         "topics": {"laser": "/scan", "gnss": "/gnss/fix", "imu": "/imu/data"},
         "clock_start_s": CLOCK_START, "log_s": round(t_end, 3), "drive_s": round(float(drive.t[-1]), 3),
         "loop_length_m": round(drive.loop_length_m, 2), "laps": opt.laps,

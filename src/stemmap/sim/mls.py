@@ -21,8 +21,19 @@ the same splines, so the IMU agrees with the poses.
 The log (:mod:`.velodyne`, :mod:`.rosbag_out`): every firing has its own pose; one
 PointCloud2 per sweep (10 Hz) in the sensor frame at each point's time (not de-skewed); an
 IMU at 200 Hz (angular velocity with a bias of ~``gyro_bias_rad_s`` per axis, a slow bias
-random walk and white noise; specific force including gravity, with bias and noise).
+random walk and white noise; specific force including gravity, with bias and noise), mounted at
+the lidar but rotated by ``imu_rpy_deg`` (roll, pitch, yaw of the IMU in the lidar's frame,
+R = Rz Ry Rx): its samples are in its own frame, and ``/tf_static`` says so (base_link =
+velodyne → imu).
 Clock: ``CLOCK_START`` (1.7e9 s) at the first firing, for both topics and the map's gps_time.
+
+The lidar (``sensor``, :mod:`.lidar`): ``vlp16`` (the default, above), or an Ouster ``os0-64``
+(64 beams over ±45°, ~50 m) or ``os1-128`` (128 beams over ±22.5°, ~120 m), 1024 columns at
+10 Hz, written as ouster-ros does (:mod:`.rosbag_out`: organized clouds on ``/ouster/points``,
+frame ``os_sensor``, ``t`` in ns); ``noise_m``, ``max_range_m`` and ``divergence_mrad`` are the
+sensor's datasheet values unless given, ``azimuth_step_deg`` sets its columns (360 / step).
+The cost grows with the beams: an os0-64 sweep at 1024 columns costs ~3 VLP-16 sweeps at 0.2°
+(~2.6 s of one core), at 256 columns ~1.8 (the per-block casting does not shrink with the columns).
 
 The map (``map.laz``): every sweep's points placed with the true poses plus a drift (a smooth
 random walk of the pose error, largest ``drift_m`` in translation (z: a third of it) and
@@ -65,11 +76,12 @@ from ..parallel import cpu_count
 from ..progress import no_step
 from .raycast import BRANCH, FOLIAGE, STEM, build_scene
 from .pcap_out import PcapWriter
-from .rosbag_out import LogWriter
+from .rosbag_out import OUSTER_DTYPE, POINT_DTYPE, LogWriter, pack_ouster
 from .scenarios import _csv, check_options, clear_stations, write_truth_trees
 from .stand import build_stand
 from .terrain import make_terrain
-from .velodyne import VLP16, SceneIndex, firing_pattern, sweep
+from .lidar import AMBIENT_STREAM, SENSORS, make_sensor, ouster_ambient, ouster_signal
+from .velodyne import SceneIndex, firing_pattern, sweep
 
 CLOCK_START = 1_700_000_000.0  # s, sim time of the first firing
 GRAVITY = 9.81                 # m/s²
@@ -79,7 +91,8 @@ GRAVITY = 9.81                 # m/s²
 class MLSOptions:
     """Options of the ``mls-loop`` scenario (all optional; units in the names or comments)."""
     duration_s: float | None = None     # log length, s (None: the whole loop, ~90 s)
-    azimuth_step_deg: float = 0.2       # VLP-16 azimuth step (0.2 = the real sensor at 10 Hz; 0.8 for tests)
+    sensor: str = "vlp16"               # the lidar (.lidar.SENSORS): vlp16, os0-64 or os1-128
+    azimuth_step_deg: float | None = None  # between firings / columns (None: the sensor's, VLP-16 0.2; 0.8 for tests)
     plot_radius_m: float = 23.0         # the truth's plot (in_plot), m
     loop_radius_m: float | None = None  # mean radius of the walked loop (None: 0.75 × plot_radius_m), m
     surround_m: float = 35.0            # trees out to this distance from the plot centre, m
@@ -93,12 +106,13 @@ class MLSOptions:
     sway_deg: float = 4.0               # largest roll from the gait and wander, degrees
     bob_m: float = 0.03                 # vertical bobbing amplitude, m
     stride_m: float = 0.6               # step length (step frequency = speed / stride), m
-    noise_m: float = 0.015              # range noise σ, m
-    max_range_m: float = 100.0          # sensor range, m
-    divergence_mrad: float = 3.0        # beam divergence, mrad
+    noise_m: float | None = None        # range noise σ (None: the sensor's, VLP-16 0.015), m
+    max_range_m: float | None = None    # sensor range (None: the sensor's, VLP-16 100), m
+    divergence_mrad: float | None = None  # beam divergence (None: the sensor's, VLP-16 3.0), mrad
     sub_rays: int = 8                   # footprint rays at depth edges (1: no footprint)
     block_deg: float = 10.0             # azimuth block cast from one pose, degrees
     imu_rate_hz: float = 200.0
+    imu_rpy_deg: tuple[float, float, float] = (180.0, 0.0, -90.0)  # the IMU's roll, pitch, yaw in the lidar's frame (R = Rz Ry Rx), degrees
     gyro_bias_rad_s: float = 0.005      # σ of the constant gyro bias per axis, rad/s
     gyro_noise_rad_s: float = 0.003     # white noise per sample, rad/s
     accel_bias_m_s2: float = 0.05       # σ of the constant accelerometer bias per axis, m/s²
@@ -112,6 +126,8 @@ class MLSOptions:
     near_stem_shrub_fraction: float = 0.35
     deadwood_per_ha: float = 120.0
     max_lean_deg: float = 5.0
+    swell_max: float = 0.3              # largest butt swell of a tree (relative radius at the base)
+    swell_m: float = 0.4                # length along the stem over which the butt swell fades (1/e), m
     bark_mm: float | None = None
     branches: bool = True
     write_point_truth: bool = True      # map_truth.npz: kind and object of every map point
@@ -121,6 +137,16 @@ class MLSOptions:
     def __post_init__(self):
         if self.duration_s is not None and self.duration_s <= 0.2:
             raise StemmapError("duration_s must be > 0.2 s")
+        if self.sensor not in SENSORS:
+            raise StemmapError(f"unknown sensor {self.sensor!r}: choose one of {', '.join(SENSORS)}")
+        if self.pcap and self.sensor != "vlp16":
+            raise StemmapError(f"pcap writes a Velodyne capture; the {self.sensor} is logged to the bags only")
+        spec = SENSORS[self.sensor]  # the datasheet's values where none is given
+        if self.azimuth_step_deg is None:
+            self.azimuth_step_deg = 360.0 / spec["columns"]
+        for name in ("noise_m", "max_range_m", "divergence_mrad"):
+            if getattr(self, name) is None:
+                setattr(self, name, spec[name])
         if not 5 <= self.plot_radius_m <= 60 or self.surround_m < self.plot_radius_m:
             raise StemmapError("plot_radius_m must be within 5–60 m and surround_m >= plot_radius_m")
         if self.slope_deg is not None and not 0 <= self.slope_deg < 30:
@@ -129,6 +155,18 @@ class MLSOptions:
             raise StemmapError("walk_speed_mps must be within 0.3–3 m/s")
         if self.voxel_m <= 0 or self.imu_rate_hz <= 0:
             raise StemmapError("voxel_m and imu_rate_hz must be > 0")
+        try:
+            rpy = tuple(float(v) for v in self.imu_rpy_deg)
+        except (TypeError, ValueError):
+            rpy = ()
+        if len(rpy) != 3 or not all(np.isfinite(rpy)) or max(map(abs, rpy)) > 360:
+            raise StemmapError("imu_rpy_deg must be three angles within ±360 degrees")
+        self.imu_rpy_deg = rpy
+
+    def imu_mount(self) -> np.ndarray:
+        """The IMU's 4×4 pose in the lidar's frame (at the lidar, rotated)."""
+        from ..io.tf import pose
+        return pose(rpy=self.imu_rpy_deg)
 
 
 def option_names() -> list[str]:
@@ -307,7 +345,7 @@ def _sweep_job(k: int):
     t0 = k * sensor.period_s
     p, R = walk.pose(t0 + t_fire)
     s = sweep(index, p, R, sensor, rngs[k])
-    return k, s.xyz, s.intensity, s.ring, s.time, s.firing.astype(np.int32), s.world, s.kind, s.obj
+    return k, s.xyz, s.intensity, s.ring, s.time, s.firing.astype(np.int32), s.world, s.kind, s.obj, s.range_m
 
 
 def _sweeps(n: int, workers: int, state):
@@ -349,8 +387,11 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     out.mkdir(parents=True, exist_ok=True)
     r_ter, r_stand, r_path, r_walk, r_scan, r_imu, r_drift, r_slope = np.random.default_rng(seed).spawn(8)
     step = steps.step if steps is not None else no_step
-    sensor = VLP16(azimuth_step_deg=opt.azimuth_step_deg, max_range_m=opt.max_range_m, noise_m=opt.noise_m,
-                   divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays, block_deg=opt.block_deg)
+    sensor = make_sensor(opt.sensor, azimuth_step_deg=opt.azimuth_step_deg, max_range_m=opt.max_range_m,
+                         noise_m=opt.noise_m, divergence_mrad=opt.divergence_mrad, sub_rays=opt.sub_rays,
+                         block_deg=opt.block_deg)
+    ouster = opt.sensor != "vlp16"
+    topic, frame = ("/ouster/points", "os_sensor") if ouster else ("/velodyne_points", "velodyne")
 
     with step("Building the stand and the walk"):
         slope = float(r_slope.uniform(5.0, 10.0)) if opt.slope_deg is None else float(opt.slope_deg)
@@ -359,7 +400,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         stand = build_stand(r_stand, terrain, plot, surround_m=opt.surround_m, shrubs_per_ha=opt.shrubs_per_ha,
                             saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
                             max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
-                            branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
+                            branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha,
+                        swell_max=opt.swell_max, swell_m=opt.swell_m)
         stems = np.array([[t.x, t.y, t.dbh_cm / 200] for t in stand.trees] +
                          [[s.x, s.y, s.dbh_cm / 200] for s in stand.saplings]).reshape(-1, 3)
         radius = 0.75 * opt.plot_radius_m if opt.loop_radius_m is None else float(opt.loop_radius_m)
@@ -385,6 +427,8 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     n_imu = int(np.floor(t_log * opt.imu_rate_hz + 1e-9))
     t_imu = np.arange(n_imu) / opt.imu_rate_hz
     om, fs = walk.imu(t_imu)
+    R_li = opt.imu_mount()[:3, :3]
+    om, fs = om @ R_li, fs @ R_li  # into the IMU's frame: v_imu = R_liᵀ v_lidar, row by row
     rb = r_imu.spawn(4)
     dt_imu = 1.0 / opt.imu_rate_hz
     b_g = rb[0].normal(0, opt.gyro_bias_rad_s, 3) + np.cumsum(rb[0].normal(0, 1e-4 * np.sqrt(dt_imu), (n_imu, 3)), axis=0)
@@ -404,9 +448,12 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
     rngs = r_scan.spawn(max(n_sweeps, 1))
     i_imu = 0
     with step(f"Walking the loop: {n_sweeps} sweeps", total=n_sweeps) as advance, \
-            LogWriter(out / "log_ros2", out / "log.bag") as log, \
+            LogWriter(out / "log_ros2", out / "log.bag", cloud_topic=topic, cloud_frame=frame,
+                      mounts={"imu": opt.imu_mount()}, t_start=CLOCK_START,
+                      record=OUSTER_DTYPE if ouster else POINT_DTYPE) as log, \
             (PcapWriter(out / "log.pcap", sensor, CLOCK_START) if opt.pcap else contextlib.nullcontext()) as pcap:
-        for k, xyz, inten, ring, tau, fj, world, kind, obj in _sweeps(n_sweeps, workers, (index, walk, sensor, rngs)):
+        for k, xyz, inten, ring, tau, fj, world, kind, obj, rng_m in _sweeps(n_sweeps, workers,
+                                                                          (index, walk, sensor, rngs)):
             t0 = k * sensor.period_s
             first = float(tau.min()) if len(tau) else 0.0
             stamp = t0 + first
@@ -415,7 +462,15 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
                 log.imu(CLOCK_START + t_imu[i_imu], gyro[i_imu], acc[i_imu], opt.gyro_noise_rad_s ** 2,
                         opt.accel_noise_m_s2 ** 2)
                 i_imu += 1
-            log.cloud(CLOCK_START + t_rec, CLOCK_START + stamp, xyz, inten, ring, (tau - first).astype(np.float32))
+            if ouster:  # organized, t in ns after the first column with a return (the stamp)
+                _, _, t_col = firing_pattern(sensor)
+                t_ns = np.round(np.maximum(t_col - first, 0.0) * 1e9).astype(np.uint32)
+                amb = ouster_ambient(sensor, ring, fj, np.random.default_rng([seed, k, AMBIENT_STREAM]))
+                data = pack_ouster(sensor.n_beams, sensor.n_firings, fj, ring, xyz, ouster_signal(inten, rng_m),
+                                   inten.astype(np.uint16), rng_m, t_ns, amb)
+                log.cloud_data(CLOCK_START + t_rec, CLOCK_START + stamp, data, sensor.n_beams)
+            else:
+                log.cloud(CLOCK_START + t_rec, CLOCK_START + stamp, xyz, inten, ring, (tau - first).astype(np.float32))
             if pcap is not None:
                 pcap.sweep(k, xyz, inten, ring, fj)
             stamps.append(stamp)
@@ -500,10 +555,13 @@ def run_mls(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=
         "start_end_distance_m": float(np.linalg.norm(p_last[0] - p_first[0])),
         "n_sweeps": n_sweeps, "n_imu": n_imu, "messages": counts,
         "points_per_sweep_mean": float(np.mean(n_points)) if n_points else 0.0,
-        "beams_per_sweep": sensor.n_firings * 16, "map_points_raw": int(n_raw), "map_points": int(len(keep)),
+        "beams_per_sweep": sensor.n_firings * sensor.n_beams, "map_points_raw": int(n_raw), "map_points": int(len(keep)),
         "clock_start_s": CLOCK_START,
-        "topics": {"points": "/velodyne_points", "imu": "/imu/data"},
-        "frames": {"points": "velodyne", "imu": "imu (= velodyne, identity extrinsic)"},
+        "topics": {"points": topic, "imu": "/imu/data"},
+        "frames": {"points": frame, "imu": f"imu: at the {frame}, rotated by imu_rpy_deg",
+                   "imu_rpy_deg_in_lidar": list(opt.imu_rpy_deg),
+                   "tf_static": {"imu": {"parent": frame, "xyz_m": [0.0, 0.0, 0.0],
+                                         "rpy_deg": list(opt.imu_rpy_deg)}}},
         "sensor": asdict(sensor),
         "imu": {"rate_hz": opt.imu_rate_hz, "gravity_m_s2": GRAVITY,
                 "gyro_bias_rad_s": [float(v) for v in b_g[0]] if n_imu else [],

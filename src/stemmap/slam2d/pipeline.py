@@ -11,7 +11,13 @@ Per scan (:meth:`TreeSlam.scan`):
    trees added tentatively, confirmed after ``confirm_sightings`` scans;
 6. false trees removed by ray casting (:mod:`.negative`);
 7. a keyframe of the map graph every ``keyframe_m``; when trees not seen for ``loop_age_s`` are
-   seen again, the loop is closed by relaxing the map graph (:mod:`.relax`).
+   seen again, the loop is closed by relaxing the map graph (:mod:`.relax`). The SLAM's pose
+   takes the correction at once; the real-time pose (:attr:`TreeSlam.pose_online`, the live
+   view, trajectory.csv's x_online) glides to it at ``GLIDE_M_S`` / ``GLIDE_RAD_S`` at most, so
+   what steers the machine does not jump.
+
+The IMU's clock against the laser's (:mod:`.timing`) is estimated online from the yaw rates
+and applied to the gyro's yaw rate prior; the GNSS fixes' latency in the final fit.
 
 GNSS fixes go to :class:`.gnss.GnssFusion`; at the end the whole relaxed path is matched to the
 fixes for UTM coordinates (:func:`.gnss.align_path`). Nothing here reads a file: the CLI's
@@ -33,8 +39,11 @@ from .negative import cast_through
 from .relax import relax
 from .scanmatch import ScanOdometry
 from .tilt import TiltFilter, level, unlevel
+from .timing import ImuClock
 
 FAILED_ODOMETRY_SD = (0.5, 0.1)  # a keyframe step whose scan matching failed: σ xy (m), θ (rad)
+GLIDE_M_S = 0.5     # the real-time pose takes a loop closure's correction at most this fast, m/s …
+GLIDE_RAD_S = 0.05  # … and turns to it at most this fast, rad/s
 
 
 def no_return_as_inf(ranges: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -70,10 +79,13 @@ class TreeSlam:
     """The SLAM state: the tree map, the keyframes, the current pose and the path."""
 
     def __init__(self, cfg: Slam2DConfig | None = None):
-        self.cfg = cfg = cfg or Slam2DConfig()
+        cfg = cfg or Slam2DConfig()
+        self.beam = cfg.beam()  # the sensor's beam and noise, as configured or from its datasheet
+        self.cfg = cfg = cfg.model_copy(update={k: self.beam[k] for k in ("divergence_mrad", "noise_m")}
+                                        | {"beam_exit_mm": self.beam["exit_mm"]})
         self.echo_cfg = EchoConfig(min_range_m=cfg.min_range_m, max_range_m=cfg.max_range_m, jump_m=cfg.jump_m,
-                                   divergence_rad=cfg.divergence_mrad * 1e-3, noise_m=cfg.noise_m,
-                                   min_dbh_cm=cfg.min_dbh_cm, max_dbh_cm=cfg.max_dbh_cm)
+                                   divergence_rad=cfg.divergence_mrad * 1e-3, exit_m=cfg.beam_exit_mm * 1e-3,
+                                   noise_m=cfg.noise_m, min_dbh_cm=cfg.min_dbh_cm, max_dbh_cm=cfg.max_dbh_cm)
         self.odometry = self._new_odometry()
         self.trees = TreeMap()
         self.kfs = Keyframes()
@@ -81,6 +93,7 @@ class TreeSlam:
         self.var_xy, self.var_th = 0.0, 0.0
         self.count = Counters()
         self.path_t: list[float] = []
+        self.path_tilt: list[tuple[float, float]] = []  # each scan's roll and pitch, rad
         self.path_online: list[np.ndarray] = []
         self.path_kf: list[int] = []           # the keyframe each scan's pose hangs from …
         self.path_rel: list[np.ndarray] = []   # … and its pose in that keyframe's frame
@@ -101,10 +114,23 @@ class TreeSlam:
         self._drop = [0, 0]  # (dropouts, beams that could have been one)
         self.spacing = 0.0
         self._v = self._dv = 0.0
+        self._glide = np.zeros(3)         # real-time pose − SLAM pose, decaying (loop closures)
+        self._prev_pose = None            # the SLAM pose of the previous scan (for the speed)
+        self._t_prev_scan = -np.inf
+        self.imu_clock = ImuClock()
+        self.imu_offset_s = 0.0 if cfg.imu_time_offset_s is None else float(cfg.imu_time_offset_s)
+        self._gyro_fed = -np.inf
 
     # ------------------------------------------------------------------ inputs
+    #: R laser ← IMU (3×3), from the log's frames; None: the IMU is aligned with the laser
+    imu_rotation: np.ndarray | None = None
+
     def imu(self, t: float, gyro, acc) -> None:
+        """One IMU sample in the IMU's frame, turned into the laser's before the tilt filter."""
         self.count.imu += 1
+        if self.imu_rotation is not None:
+            R = self.imu_rotation
+            gyro, acc = R @ np.asarray(gyro, float), R @ np.asarray(acc, float)
         self.tilt.add(float(t), gyro, acc)
         if np.isfinite(gyro[2]):
             self._gyro.append((float(t), float(gyro[2])))
@@ -114,12 +140,20 @@ class TreeSlam:
         self.fixes.append(fix)
 
     def _yaw_rate(self, t0: float, t1: float) -> float | None:
+        """The gyro's mean yaw rate between two scans, read on the IMU's clock (t + offset);
+        the samples go to the offset's estimator first when it is still to be estimated."""
         g = self._gyro
         if not g:
             return None
-        vals = [w for t, w in g if t0 < t <= t1]
-        if len(g) > 64:
-            del g[:len(g) - 64]
+        if self.cfg.imu_time_offset_s is None and not self.imu_clock.done:
+            self.imu_clock.gyro([s for s in g if s[0] > self._gyro_fed])
+            self._gyro_fed = g[-1][0]
+        d = self.imu_offset_s
+        vals = [w for t, w in g if t0 + d < t <= t1 + d]
+        if not vals and d > 0:  # the samples of the scan's interval not in yet: the latest
+            vals = [w for t, w in g[-4:] if t > t0]
+        if len(g) > 128:
+            del g[:len(g) - 128]
         return float(np.mean(vals)) if vals else None
 
     # ------------------------------------------------------------------ one scan
@@ -156,7 +190,12 @@ class TreeSlam:
         m = self.odometry.last_match
         ok = m is not None and m.ok
         delta = np.zeros(3) if self._odom_prev is None else between(self._odom_prev, odom)
+        if ok and self._odom_prev is not None and self.cfg.imu_time_offset_s is None and not self.imu_clock.done:
+            self.imu_clock.step(self._t_prev_scan, t, float(delta[2]))
+            if self.imu_clock.done:
+                self.imu_offset_s = float(self.imu_clock.estimate.offset_s)
         self._odom_prev = odom
+        self._t_prev_scan = t
         if self._odom_at_kf is None:
             self._odom_at_kf = odom
         if not ok and c.scans > 1:
@@ -184,15 +223,33 @@ class TreeSlam:
         self._count_dropouts(rr)
         if cfg.ray_casting and self.trees.n and not self.lost:
             self._ray_cast(rr, scan, pose)
-        # 7. keyframes, loops
+        # 7. keyframes, loops (which may move self.pose), the real-time pose
         self._keyframe(t, odom)
+        self._glide_on(t - self.path_t[-1] if self.path_t else 0.0)
         self.path_t.append(t)
-        self.path_online.append(pose.copy())
+        self.path_tilt.append((self.roll, self.pitch))
+        self.path_online.append(self.pose_online)
         self.path_kf.append(len(self.kfs) - 1)
-        self.path_rel.append(between(self.kfs.poses[-1], pose))
+        self.path_rel.append(between(self.kfs.poses[-1], self.pose))
+        self._prev_pose = self.pose.copy()
         r, a = rr[valid], angles[valid]
         self._last_scan = (np.column_stack([r * np.cos(a), r * np.sin(a)]), pose.copy(), self.roll, self.pitch)
         return True
+
+    @property
+    def pose_online(self) -> np.ndarray:
+        """The real-time pose: the SLAM's plus what is left of the loop closures' corrections."""
+        p = self.pose + self._glide
+        p[2] = wrap(p[2])
+        return p
+
+    def _glide_on(self, dt: float) -> None:
+        """The correction left shrinks by at most GLIDE_M_S·dt (xy) and GLIDE_RAD_S·dt (θ)."""
+        g = self._glide
+        n = float(np.hypot(g[0], g[1]))
+        if n > 0:
+            g[:2] *= max(0.0, n - GLIDE_M_S * max(dt, 0.0)) / n
+        g[2] = np.sign(g[2]) * max(0.0, abs(g[2]) - GLIDE_RAD_S * max(dt, 0.0))
 
     @property
     def last_scan_xy(self) -> np.ndarray:
@@ -253,7 +310,8 @@ class TreeSlam:
         w_d = 1 / (esd ** 2 + 0.005 ** 2)
         if len(assoc.echo):
             i = assoc.echo
-            T.update(assoc.tree, ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i])
+            T.update(assoc.tree, ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i],
+                     echoes.arc_m[i], echoes.arc_sd_m[i])
         new = np.ones(len(echoes), bool)
         new[assoc.echo] = False
         new &= er < cfg.map_range_m
@@ -263,7 +321,8 @@ class TreeSlam:
             gap = np.hypot(*(T.xy[act][None, :, :] - ew[j][:, None, :]).transpose(2, 0, 1)) \
                 - 0.5 * (T.d_m[act][None, :] + ed[j][:, None])
             new[j[gap.min(1) < 0.3]] = False
-        kf_new = [(T.add(ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i]), i)
+        kf_new = [(T.add(ew[i], 1 / e_var[i], ed[i], w_d[i], t, er[i], echoes.width_rad[i], echoes.near_m[i],
+                         echoes.arc_m[i], echoes.arc_sd_m[i]), i)
                   for i in np.flatnonzero(new)]
         seen = T.n_seen[:T.n]
         T.status[:T.n][(T.status[:T.n] == TENTATIVE) & (seen >= cfg.confirm_sightings)] = CONFIRMED
@@ -296,10 +355,10 @@ class TreeSlam:
 
     def _speed(self, t: float, pose: np.ndarray) -> None:
         """The forward speed and its rate (smoothed over ~0.5 s) for the tilt filter."""
-        if self.path_t:
+        if self.path_t and self._prev_pose is not None:
             dt = t - self.path_t[-1]
             if 0 < dt < 1.0:
-                v = float(between(self.path_online[-1], pose)[0] / dt)
+                v = float(between(self._prev_pose, pose)[0] / dt)
                 a = min(1.0, dt / 0.5)
                 v_new = self._v + a * (v - self._v)
                 self._dv += a * ((v_new - self._v) / dt - self._dv)
@@ -368,11 +427,15 @@ class TreeSlam:
             self.close_loop(t)
 
     def close_loop(self, t: float) -> dict:
-        """Relax the map graph and carry the current pose along with its keyframe."""
+        """Relax the map graph and carry the current pose along with its keyframe; the real-time
+        pose keeps where it was and glides to the corrected one (:meth:`_glide_on`)."""
         t0 = time.perf_counter()
         before = self.kfs.poses[-1].copy()
+        old = self.pose.copy()
         info = relax(self.kfs, self.trees, iterations=4)
         self.pose = compose(self.kfs.poses[-1], between(before, self.pose))
+        self._glide += old - self.pose
+        self._glide[2] = wrap(self._glide[2])
         self._last_relax_t = t
         self._old_seen.clear()
         self.count.loop_closures += 1
@@ -381,7 +444,10 @@ class TreeSlam:
 
     # ------------------------------------------------------------------ results
     def finish(self) -> None:
-        """The final relaxation over the whole drive."""
+        """The final relaxation over the whole drive (and the IMU's offset, if still unknown)."""
+        if self.cfg.imu_time_offset_s is None and not self.imu_clock.done and self.count.imu:
+            self.imu_clock.gyro([s for s in self._gyro if s[0] > self._gyro_fed])
+            self.imu_clock.solve()
         if self.cfg.relaxation and len(self.kfs) > 1:
             t0 = time.perf_counter()
             relax(self.kfs, self.trees)
@@ -453,10 +519,44 @@ def run(source, out_dir, cfg=None, *, force: bool = False, quiet: bool = False, 
     return summary
 
 
+def mounts(source, s2: Slam2DConfig) -> dict:
+    """The lever arm (the GNSS antenna in the laser's frame, x ahead, y left, z up: tilted with
+    the machine's roll and pitch by the fusion) and R laser ← IMU, each with its source: the configured lever
+    arm ("config"), else the log's frames (the NavSatFix's and the Imu's frame in the LaserScan's:
+    "/tf_static", "/tf", "frames.csv"), else none (0, 0 and identity; the live sensors)."""
+    frames, ids = getattr(source, "frames", None), getattr(source, "frame_ids", None) or {}
+    laser = ids.get("scan")
+    ant, ant_src = frames.mount(laser, ids.get("fix")) if frames is not None else (None, "none")
+    imu, imu_src = frames.mount(laser, ids.get("imu")) if frames is not None else (None, "none")
+    if s2.gnss_lever_arm_m is not None:
+        lever, lever_src = np.asarray(s2.gnss_lever_arm_m, float), "config"
+    elif ant is not None:
+        lever, lever_src = ant[:3, 3].copy(), ant_src
+    else:
+        lever, lever_src = np.zeros(2), "none"
+    R = imu[:3, :3] if imu is not None else np.eye(3)
+    return {"lever_arm_m": lever, "lever_arm_source": lever_src,
+            "antenna_in_laser_m": None if ant is None else ant[:3, 3], "imu_rotation": R,
+            "imu_rotation_source": imu_src, "frame_ids": dict(ids),
+            "tf": frames.source if frames is not None else "none"}
+
+
+def _frames_summary(m: dict) -> dict:
+    from ..io.tf import rpy_deg
+    rnd = lambda v: None if v is None else [round(float(x), 4) for x in v]  # noqa: E731
+    return {"lever_arm_m": rnd(m["lever_arm_m"]), "lever_arm_source": m["lever_arm_source"],
+            "antenna_in_laser_m": rnd(m["antenna_in_laser_m"]),
+            "imu_rpy_deg": rnd(rpy_deg(m["imu_rotation"])), "imu_rotation_source": m["imu_rotation_source"],
+            "frame_ids": m["frame_ids"], "transforms": m["tf"]}
+
+
 def _run(source, od, cfg, st, crs, live_view) -> dict:
     from ..errors import StemmapError
     s2 = cfg.slam2d
     slam = TreeSlam(s2)
+    mount = mounts(source, s2)
+    if mount["imu_rotation_source"] != "none":
+        slam.imu_rotation = mount["imu_rotation"]
     path_xy: list = []
     t0 = time.perf_counter()
     ended = None
@@ -469,11 +569,12 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
                     if slam.scan(ev):
                         advance()
                         if live_view is not None:
-                            path_xy.append((float(slam.pose[0]), float(slam.pose[1])))
+                            online = slam.pose_online
+                            path_xy.append((float(online[0]), float(online[1])))
                             trees = None
                             if ev.t >= next_trees:
                                 trees, next_trees = _live_trees(slam), ev.t + LIVE_TREES_EVERY_S
-                            live_view.publish(scan_xy=slam.last_scan_xy, pose=slam.pose, trees=trees, path=path_xy,
+                            live_view.publish(scan_xy=slam.last_scan_xy, pose=online, trees=trees, path=path_xy,
                                               stats={"removed": slam.count.removed, "loops": slam.count.loop_closures})
                 elif kind == "fix":
                     slam.fix(ev)
@@ -499,12 +600,16 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
         from .gnss import align_path
         with st.step("Matching the path to the GNSS fixes"):
             alignment, why = align_path(t, P[:, :2], slam.fixes, crs, theta_local=P[:, 2],
-                                        lever_arm_m=np.asarray(s2.gnss_lever_arm_m, float))
+                                        lever_arm_m=mount["lever_arm_m"], latency_s=s2.gnss_time_offset_s,
+                                        tilt=np.array(slam.path_tilt))
         if alignment is None:
             warnings.append(f"GNSS fixes not usable ({why}): the map is in the local frame (the first pose)")
+        elif alignment.latency_note.startswith("0 used"):
+            warnings.append(f"GNSS latency: {alignment.latency_note}")
     elif not slam.fixes:
         warnings.append("no GNSS in the log: the map is in the local frame (the first pose)")
-    diam, widening = slam.trees.final_diameters(s2.diameter_range_m, s2.divergence_mrad * 1e-3, slam.spacing or 0.0087)
+    from .graph import calibrate_beam
+    diam, widening, beam = calibrate_beam(slam.trees, slam.beam, s2.diameter_range_m, slam.spacing or 0.0087)
     mapped = slam.mapped()
     if alignment is not None:
         EN = alignment.to_grid(P[:, :2])
@@ -517,8 +622,10 @@ def _run(source, od, cfg, st, crs, live_view) -> dict:
         trees, extra = tree_table(slam, mapped, diam, utm)
         write_trees(od.path("trees.csv"), trees, extra)
         summary = _summary(slam, source, trees, alignment, t, P, t_slam, warnings, cfg)
+        summary["frames"] = _frames_summary(mount)
         summary.update(_stand_figures(trees, P[:, :2]))
         summary["map"]["beam_widening_mrad"] = round(1e3 * widening, 3)
+        summary["beam"] = beam
         summary["map"]["dropout_rate"] = round(slam.dropout_rate(), 4)
         if trees:
             from ..io.gis import write_trees_gis
@@ -564,6 +671,19 @@ def _stand_figures(trees, path_xy: np.ndarray, cell: float = 1.0) -> dict:
             "area_method": f"the strip within {STRIP_M:g} m of the path"}
 
 
+def _imu_offset_summary(slam: TreeSlam) -> dict:
+    """The IMU's stamps minus the laser's: given, or estimated online (and what was used)."""
+    r = (lambda v: None if v is None else round(float(v), 4))  # noqa: E731
+    if slam.cfg.imu_time_offset_s is not None:
+        return {"used_s": r(slam.imu_offset_s), "estimate_s": None, "sd_s": None, "source": "given"}
+    e = slam.imu_clock.estimate
+    if e is None:
+        return {"used_s": r(slam.imu_offset_s), "estimate_s": None, "sd_s": None,
+                "source": "0 used: no IMU" if not slam.count.imu else "0 used: not estimated"}
+    return {"used_s": r(slam.imu_offset_s), "estimate_s": r(e.offset_s), "sd_s": r(e.sd_s),
+            "source": "estimated" if e.offset_s is not None else f"0 used: {e.note}", "steps": e.n_steps}
+
+
 def _summary(slam: TreeSlam, source, trees, alignment, t, P, t_slam, warnings, cfg) -> dict:
     c = slam.count
     dist = float(np.hypot(*np.diff(P[:, :2], axis=0).T).sum()) if len(P) > 1 else 0.0
@@ -582,7 +702,9 @@ def _summary(slam: TreeSlam, source, trees, alignment, t, P, t_slam, warnings, c
         "gnss": None if alignment is None else {
             "crs": alignment.crs, "n_used": alignment.n_used, "n_outliers": alignment.n_outliers,
             "rms_m": round(alignment.rms_m, 3), "sd_position_m": round(alignment.sd_pos_m, 3),
-            "sd_heading_deg": round(alignment.sd_heading_deg, 3), "fixes": c.fixes},
+            "sd_heading_deg": round(alignment.sd_heading_deg, 3), "fixes": c.fixes,
+            "latency": alignment.latency_summary()},
+        "imu": {"samples": c.imu, "time_offset": _imu_offset_summary(slam)},
         "counts": {k: v for k, v in vars(c).items() if k != "warnings"},
         "warnings": warnings,
         "run": {"settings": cfg.slam2d.model_dump(mode="json"), "slam_s": round(t_slam, 3)},
