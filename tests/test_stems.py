@@ -38,9 +38,11 @@ class Scene:
         return self.g * np.asarray(x)
 
     def stem(self, x, y, dbh_cm, height, lean_deg=0.0, lean_az_deg=0.0, q=1.0, p=0.7,
-             stations=((0.0, 0.0),), noise=0.002, h_visible=None, crown_base=None, crown_r=1.5):
+             stations=((0.0, 0.0),), noise=0.002, h_visible=None, crown_base=None, crown_r=1.5,
+             swell=0.0, swell_m=0.4):
         """A stem whose axis passes (x, y) at 1.3 m above the ground; DBH = area-equivalent
-        diameter of the elliptic section (axis ratio q); taper exponent p; returns truth."""
+        diameter of the elliptic section (axis ratio q); taper exponent p; a butt swell of
+        ``swell`` (relative, at the foot) fading over ``swell_m``; returns truth."""
         rng = self.rng
         lr, az = np.radians(lean_deg), np.radians(lean_az_deg)
         u = np.array([np.sin(lr) * np.cos(az), np.sin(lr) * np.sin(az), np.cos(lr)])
@@ -56,6 +58,7 @@ class Scene:
         s_top = L if h_visible is None else min(L, (self.ground(x) + h_visible - base[2]) / u[2])
         s = np.arange(-0.2, s_top, self.spacing)
         r = r_bh * np.clip((L - s) / (L - s_bh), 0, None) ** p
+        r *= (1 + swell * np.exp(-np.maximum(s, 0) / swell_m)) / (1 + swell * np.exp(-s_bh / swell_m))
         e1 = np.cross(u, [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(u, e1)
@@ -499,6 +502,48 @@ def test_section_ovality_recovers_the_area_equivalent_dbh():
     assert abs(200 * fit.r - 200 * r_eq) <= 0.3
     sl = section_circles(p, axis, 0.165, taper, 1.3, 0.02, 2.5)
     assert abs(200 * np.median(sl.circles[:, 2] - taper * sl.offsets) - 200 * r_eq) > 1.0
+
+
+def _swollen_stand(seed=11):
+    """Six stems flaring towards the foot seen all round, three seen from one side only."""
+    sc = Scene(seed=seed, extent=7.0)
+    rng = np.random.default_rng(seed)
+    truth = []
+    for k in range(9):
+        a = 2 * np.pi * k / 9
+        x, y = 3.0 * np.cos(a), 3.0 * np.sin(a)
+        one_side = k % 3 == 2
+        st = ((x + 4 * np.cos(a), y + 4 * np.sin(a)),) if one_side else FULL
+        truth.append(sc.stem(x, y, float(rng.uniform(25, 40)), 15.0, stations=st, h_visible=5.0,
+                             swell=0.35, swell_m=0.9, noise=0.003) | {"one_side": one_side})
+    return sc, truth
+
+
+def test_butt_swell_is_measured_not_extrapolated(monkeypatch):
+    """A stand whose stems flare well past breast height: the section above carried down the
+    taper misses the flare (reads low), so the stand's swell at breast height, from the stems
+    seen all round, both admits their section at breast height and widens the section above
+    of those seen from one side."""
+    import stemmap.stems.measure as measure
+    sc, truth = _swollen_stand()
+    xyz = sc.cloud()
+
+    def errors():
+        trees = run(xyz)
+        out = []
+        for t in truth:
+            tr, d = nearest(trees, t["x"], t["y"])
+            assert d < 0.05
+            out.append((tr.dbh_cm - t["dbh_cm"], t["one_side"]))
+        return np.array([e for e, _ in out]), np.array([o for _, o in out])
+
+    err, one_side = errors()  # (measured: −0.15 … −0.07 cm on all nine)
+    assert abs(err.mean()) <= 0.25 and np.abs(err).max() <= 0.5
+    assert abs(err[one_side].mean()) <= 0.3
+    monkeypatch.setattr(measure, "MIN_SWELL_STEMS", 10 ** 6)  # no stand swell: the old rule
+    err0, _ = errors()
+    assert err0[one_side].mean() < -1.0  # the flare missed (−1.3 … −1.5 cm)
+    assert np.abs(err0[~one_side] - err[~one_side]).max() < 0.05  # seen all round: measured either way
 
 
 def test_section_ovality_prior_keeps_a_narrow_arc_round():

@@ -85,7 +85,8 @@ def regrow(stem: Stem, terrain: Terrain, dbh_cm: float, height_m: float, crown_b
     u = stem.axis
     zg, base, s_bh = axis_base(terrain, stem.x, stem.y, u)
     length = (zg + height_m - base[2]) / u[2]
-    s, r = stem_taper(length, s_bh, dbh_cm / 200.0, stem.taper_p, stem.swell, fine=stem.kind == "tree")
+    s, r = stem_taper(length, s_bh, dbh_cm / 200.0, stem.taper_p, stem.swell, fine=stem.kind == "tree",
+                      swell_m=stem.swell_m)
     if top_m is not None and top_m < height_m:
         cut = (zg + top_m - base[2]) / u[2]
         r_cut = float(np.interp(cut, s, r))

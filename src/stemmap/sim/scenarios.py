@@ -67,6 +67,8 @@ class ScenarioOptions:
     litter: bool = True                    # litter lumps on the ground
     bark_mm: float | None = None           # bark furrow depth (None: random 2–5 mm per tree; 0: smooth)
     max_lean_deg: float = 5.0              # largest stem lean, degrees
+    swell_max: float = 0.3                 # largest butt swell of a tree (relative radius at the base; each tree from a third of it up)
+    swell_m: float = 0.4                   # length along the stem over which the butt swell fades (1/e), m
     branches: bool = True                  # branches and dead stubs
     shrubs_per_ha: float = 300.0
     saplings_per_ha: float = 150.0
@@ -154,7 +156,7 @@ def _csv(header: list[str], rows: list[list]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     for r in rows:
-        w.writerow(["" if v is None else (f"{v:.12g}" if isinstance(v, float) else v) for v in r])
+        w.writerow(["" if v is None else (f"{v:.15g}" if isinstance(v, float) else v) for v in r])
     return buf.getvalue()
 
 
@@ -241,7 +243,8 @@ def build_tls_world(scenario: str, seed: int, plot, opt: ScenarioOptions) -> TLS
     stand = build_stand(r_stand, terrain, plot, surround_m=surround, shrubs_per_ha=opt.shrubs_per_ha,
                         saplings_per_ha=opt.saplings_per_ha, near_stem_shrub_fraction=opt.near_stem_shrub_fraction,
                         max_lean_deg=opt.max_lean_deg, bark_m=None if opt.bark_mm is None else opt.bark_mm / 1000,
-                        branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha)
+                        branches=opt.branches, deadwood_per_ha=opt.deadwood_per_ha,
+                        swell_max=opt.swell_max, swell_m=opt.swell_m)
     st_xy = place_stations(r_st, opt, stand)
     stand = clear_stations(stand, st_xy, opt.station_clearance_m)
     yaws = r_yaw.uniform(-np.pi, np.pi, len(st_xy))  # levelled stations, random headings

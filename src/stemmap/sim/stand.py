@@ -64,6 +64,7 @@ class Stem:
     stubs: int = 0            # how many of ``branches`` are dead stubs (the first rows)
     taper_p: float = 0.7      # taper exponent p of r(s) (kept when the stem grows, see stem_taper)
     swell: float = 0.2        # butt swell amplitude of r(s)
+    swell_m: float = 0.4      # butt swell decay length along the axis, m
 
     @property
     def length(self) -> float:
@@ -164,9 +165,10 @@ def _breakpoints(length: float, s_bh: float, fine: bool) -> np.ndarray:
 
 def make_stem(rng: np.random.Generator, terrain: Terrain, tree_id: int, kind: str, x: float, y: float,
               dbh_cm: float, height_m: float, max_lean_deg: float = 5.0, downhill_bias: bool = True,
-              bark_m: float | None = None) -> Stem:
+              bark_m: float | None = None, swell_max: float = 0.3, swell_m: float = 0.4) -> Stem:
     """Build one stem whose axis passes through (x, y) at 1.3 m above the smooth ground and whose
-    diameter there is ``dbh_cm``; lean, taper, ellipticity and bark drawn from ``rng``."""
+    diameter there is ``dbh_cm``; lean, taper, ellipticity and bark drawn from ``rng``; a tree's
+    butt swell amplitude from ``swell_max`` / 3 to ``swell_max``, decaying over ``swell_m``."""
     lean = rng.uniform(0.0, max_lean_deg)
     if downhill_bias and terrain.slope_deg > 5 and rng.random() < 0.5:
         az = np.pi + rng.normal(0, 0.6)  # world: downhill is -x
@@ -179,8 +181,9 @@ def make_stem(rng: np.random.Generator, terrain: Terrain, tree_id: int, kind: st
     length = (top_z - base[2]) / u[2]
     r_bh = dbh_cm / 200.0
     p = rng.uniform(0.6, 0.8) if kind == "tree" else rng.uniform(0.8, 1.0)
-    swell = rng.uniform(0.1, 0.3) if kind == "tree" else 0.05
-    s, r = stem_taper(length, s_bh, r_bh, p, swell, fine=kind == "tree")
+    swell = rng.uniform(swell_max / 3, swell_max) if kind == "tree" else 0.05
+    swell_m = swell_m if kind == "tree" else 0.4
+    s, r = stem_taper(length, s_bh, r_bh, p, swell, fine=kind == "tree", swell_m=swell_m)
     q = rng.uniform(0.9, 1.0)
     a, b = _perp_basis(u)
     w = rng.uniform(0, np.pi)
@@ -198,7 +201,7 @@ def make_stem(rng: np.random.Generator, terrain: Terrain, tree_id: int, kind: st
         dens = rng.uniform(1.0, 2.0)
     return Stem(tree_id, kind, float(x), float(y), zg, float(dbh_cm), float(height_m), float(crown_base),
                 crown_r, float(dens), float(lean), u, base, e1, e2, float(q), float(bark_m), s, r,
-                float(s_bh), taper_p=float(p), swell=float(swell))
+                float(s_bh), taper_p=float(p), swell=float(swell), swell_m=float(swell_m))
 
 
 def axis_base(terrain: Terrain, x: float, y: float, u: np.ndarray) -> tuple[float, np.ndarray, float]:
@@ -217,14 +220,14 @@ def axis_base(terrain: Terrain, x: float, y: float, u: np.ndarray) -> tuple[floa
 
 
 def stem_taper(length: float, s_bh: float, r_bh: float, p: float, swell: float,
-               fine: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The taper ``r(s) = r_bh ((L - s)/(L - s_bh))^p (1 + swell e^{-s/0.4}) / (… at s_bh)`` on the
+               fine: bool = True, swell_m: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+    """The taper ``r(s) = r_bh ((L - s)/(L - s_bh))^p (1 + swell e^{-s/swell_m}) / (… at s_bh)`` on the
     axis breakpoints (``fine``: the denser spacing of trees); returns (s, r), r = 0 at the top."""
     s = _breakpoints(length, s_bh, fine=fine)
 
     def shape(sv):
         sv = np.maximum(sv, 0.0)
-        return np.clip((length - sv) / (length - s_bh), 0, None) ** p * (1 + swell * np.exp(-sv / 0.4))
+        return np.clip((length - sv) / (length - s_bh), 0, None) ** p * (1 + swell * np.exp(-sv / swell_m))
 
     r = r_bh * shape(s) / shape(np.array(s_bh))
     r[-1] = 0.0
@@ -297,7 +300,8 @@ def build_stand(rng: np.random.Generator, terrain: Terrain, plot: int | str | No
                 surround_m: float = 0.0, tally_path: str | Path = TALLY, density_per_ha: float = 400.0,
                 shrubs_per_ha: float = 300.0, saplings_per_ha: float = 150.0,
                 near_stem_shrub_fraction: float = 0.35, max_lean_deg: float = 5.0,
-                bark_m: float | None = None, branches: bool = True, deadwood_per_ha: float = 120.0) -> Stand:
+                bark_m: float | None = None, branches: bool = True, deadwood_per_ha: float = 120.0,
+                swell_max: float = 0.3, swell_m: float = 0.4) -> Stand:
     """The world's vegetation.
 
     ``plot``: a tally plot id, ``None`` (a plot chosen by the seed) or ``"synthetic"``.
@@ -352,7 +356,7 @@ def build_stand(rng: np.random.Generator, terrain: Terrain, plot: int | str | No
     trees = []
     for i, (p, d, hh) in enumerate(zip(xy, dbh, hgt)):  # loop over trees
         st = make_stem(rng, terrain, i + 1, "tree", p[0], p[1], round(float(d), 1), float(max(hh, 4.0)),
-                       max_lean_deg=max_lean_deg, bark_m=bark_m)
+                       max_lean_deg=max_lean_deg, bark_m=bark_m, swell_max=swell_max, swell_m=swell_m)
         st.field_tree, st.in_plot, st.height_measured = field_ids[i], bool(in_plot[i]), bool(measured[i])
         if branches:
             grow_branches(rng, st)

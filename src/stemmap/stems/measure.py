@@ -47,7 +47,7 @@ from ..parallel import Background, map_items
 from ..sampling import spatial_seed
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
-from .section import (AROUND_M, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
+from .section import (AROUND_M, AROUND_MIN_ARC_DEG, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
                       strong_returns)
 from .detect import StemCandidate, opaque_ransac, refine_circle
 from .reference import ReferenceDBH, auto_threshold, reference_dbh
@@ -85,10 +85,12 @@ class StemMeasurement:
 class StandFigures:
     """The plot-level figures every stem's measurement uses: the taper (step 3c; None when
     unknown), the bark's noise level (median breast-height fit residual, m: a fit far rougher
-    is spoilt) and the candidates' point spacing (m: the crown voxels)."""
+    is spoilt), the candidates' point spacing (m: the crown voxels) and the butt swell at
+    breast height (step 3c'', relative)."""
     taper: float | None
     noise_m: float
     spacing_m: float
+    swell: float = 0.0
 
 
 def stand_contributions(measured: list["StemMeasurement"], candidates: list[StemCandidate], cfg: Config,
@@ -99,7 +101,8 @@ def stand_contributions(measured: list["StemMeasurement"], candidates: list[Stem
     ms = [sm for sm in measured if keep is None or keep(*sm.found_at)]
     cs = [c for c in candidates if keep is None or keep(c.x, c.y)]
     return {"slopes": taper_slopes(ms, cfg), "rmse": [float(sm.dbh.rmse) for sm in ms],
-            "spacing": [float(c.spacing_m) for c in cs]}
+            "spacing": [float(c.spacing_m) for c in cs],
+            "swell": [v for v in (breast_height_swell(sm, cfg) for sm in ms) if v is not None]}
 
 
 def stand_figures(contributions: list[dict]) -> StandFigures:
@@ -107,9 +110,11 @@ def stand_figures(contributions: list[dict]) -> StandFigures:
     slopes = [v for c in contributions for v in c["slopes"]]
     rmse = [v for c in contributions for v in c["rmse"]]
     spacing = [v for c in contributions for v in c["spacing"]]
+    swell = [v for c in contributions for v in c.get("swell", [])]
     taper = float(np.clip(np.median(slopes), -0.03, 0.0)) if len(slopes) >= 3 else None
     return StandFigures(taper, float(np.median(rmse)) if rmse else np.inf,
-                        float(np.median(spacing)) if spacing else 0.0)
+                        float(np.median(spacing)) if spacing else 0.0,
+                        float(np.clip(np.median(swell), 0.0, MAX_SWELL)) if len(swell) >= MIN_SWELL_STEMS else 0.0)
 
 
 class ColumnIndex:
@@ -412,6 +417,27 @@ def taper_slopes(measured: list[StemMeasurement], cfg: Config, span_m: float = 4
     return slopes
 
 
+MAX_SWELL = 0.15  # the stand's butt swell at breast height is taken as at most this (relative)
+MIN_SWELL_STEMS = 5  # stems seen all round at breast height that the stand's swell needs
+
+
+def breast_height_swell(sm: "StemMeasurement", cfg: Config, near_m: float = 0.25) -> float | None:
+    """Step 3c'': how much wider (relative) a stem seen all round at breast height is there than
+    its tracked radii ``SECTION_M`` above carried down along its own taper predict — the butt
+    swell that the section above misses. Its median over the stand (``stand_figures``) says how
+    much wider a stem may be at breast height before undergrowth is the likelier cause, and
+    what the section above needs for a stem not seen all round. None where the stem was not
+    seen all round at breast height or not followed far enough up."""
+    hb = cfg.measure.breast_height_m
+    near = [q.r for q in sm.slices if abs(q.h - hb) <= near_m and q.arc_deg >= AROUND_MIN_ARC_DEG]
+    up = [q for q in sm.slices if SECTION_M[0] <= q.h - hb <= SECTION_M[1]]
+    own = [q for q in sm.slices if 0.0 <= q.h - hb <= 4.0]
+    if len(near) < 2 or len(up) < 4 or len(own) < 8:
+        return None
+    taper = float(np.clip(_theil_sen(np.array([q.h for q in own]), np.array([q.r for q in own]))[1], -0.03, 0.0))
+    return float(np.median(near)) / carried_down(up, taper, hb) - 1.0
+
+
 def carried_down(slices: list[StemSlice], taper: float, hb: float) -> float:
     """The median radius of tracked ``slices`` carried down to breast height ``hb`` along
     ``taper`` (dr/dh)."""
@@ -470,7 +496,7 @@ def section_start(sm: StemMeasurement, taper: float, hb: float) -> float:
 
 def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: Config,
                 intensity: np.ndarray | None = None, source: np.ndarray | None = None,
-                rough: bool = False) -> Circle | None:
+                rough: bool = False, swell: float = 0.0) -> Circle | None:
     """Step 3h: the breast-height circle with the radius from the section around it, or above
     it where undergrowth spoils the one around it (:mod:`.section`: many slabs, a common
     ovality where the arcs allow it; weak returns at the silhouettes left out when the cloud
@@ -491,7 +517,7 @@ def section_dbh(sm: StemMeasurement, xyz: np.ndarray, taper: float | None, cfg: 
                             None if source is None else source[col])
     p = xyz[col] if strong is None else xyz[col[strong]]
     fit = dbh_around_breast_height(p, sm.axis, r0, taper, hb, sm.band, m.outlier_sigma,
-                                   OVAL_MIN_ARC_DEG if strong is None else 0.0)
+                                   OVAL_MIN_ARC_DEG if strong is None else 0.0, swell)
     if fit is None:
         return None
     c = sm.dbh
@@ -514,6 +540,7 @@ class _Shared:
     measured: list[StemMeasurement] = field(default_factory=list)
     taper: float | None = None
     rough: float = np.inf  # a breast-height fit residual beyond this is spoilt, m
+    swell: float = 0.0  # the stand's butt swell at breast height (relative)
     axes: list[StemAxis] = field(default_factory=list)
     radii: np.ndarray | None = None
     cand_all: np.ndarray | None = None  # the candidate axes of the columns' points
@@ -576,7 +603,7 @@ def _section_of_stem(st: _Shared, i: int) -> Circle | None:
     """Step 3h for measured stem i (``section_dbh``)."""
     sm = st.measured[i]
     return section_dbh(sm, st.xyz, stem_taper(sm, st.taper, st.cfg), st.cfg, st.intensity, st.source,
-                       rough=sm.dbh.rmse > st.rough)
+                       rough=sm.dbh.rmse > st.rough, swell=st.swell)
 
 
 def reference_of_stem(st: _Shared, t: int) -> ReferenceDBH:
@@ -666,6 +693,7 @@ def finish_stems(state: "_Shared", measured: list, hidden: list, stand: StandFig
     # a breast-height fit far rougher than the plot's bark: a shrub or a neighbour's branch
     # across the slab
     state.measured, state.taper, state.rough = measured, taper, ROUGH_FACTOR * stand.noise_m
+    state.swell = stand.swell
     above = map_items(_section_of_stem, len(measured), state, cfg.workers)
     # without a section: a rough breast-height fit is replaced by the stem above it carried
     # down along the taper; a smooth one is blended with it

@@ -27,7 +27,9 @@ local curvature of whatever arc the stations saw. The section above it holds man
    all round there (``AROUND_MIN_ARC_DEG``: a walk round the tree; partial arcs from a few
    stations are better served by the longer section above) and it is not more than ``SPOILT``
    wider than the section above, a sign of the undergrowth or a shrub at breast height (which
-   only ever widens a circle).
+   only ever widens a circle). "Wider" allows for the stand's butt swell at breast height
+   (``measure.breast_height_swell``: stems flare towards the foot by as much as their species
+   and site make them), and the section above, where it is used, is widened by it.
 
 ``strong_returns`` leaves out beforehand the returns of beams that were only partly on the
 bark or grazed it — at the silhouette edges, where the beam footprint makes a stem look wider
@@ -211,14 +213,17 @@ def dbh_from_section(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, h
 
 
 def dbh_around_breast_height(p: np.ndarray, axis: StemAxis, r_bh: float, taper: float, hb: float,
-                             band: float, k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG) -> SectionFit | None:
+                             band: float, k: float, min_oval_arc_deg: float = OVAL_MIN_ARC_DEG,
+                             swell: float = 0.0) -> SectionFit | None:
     """Step 4: the section around breast height where it was seen all round and is not spoilt,
-    else the section above it (None when the section above gives none: nothing to tell a
-    spoilt section by). The slabs of both are fitted once."""
+    else the section above it widened by the stand's butt swell at breast height ``swell``
+    (relative; what the taper carried down from above misses); None when the section above
+    gives none: nothing to tell a spoilt section by. The slabs of both are fitted once."""
     slabs = section_circles(p, axis, r_bh, taper, hb, band, k, (AROUND_M[0], SECTION_M[1]))
     above = section_radius(slabs.within(SECTION_M), taper, band, k, min_oval_arc_deg)
     around = section_radius(slabs.within(AROUND_M), taper, band, k, min_oval_arc_deg)
-    if (above is not None and around is not None and around.arc_deg >= AROUND_MIN_ARC_DEG
-            and around.r <= (1 + SPOILT) * above.r):
+    if above is None:
+        return None
+    if around is not None and around.arc_deg >= AROUND_MIN_ARC_DEG and around.r <= (1 + swell + SPOILT) * above.r:
         return around
-    return above
+    return above._replace(r=above.r * (1 + swell))
