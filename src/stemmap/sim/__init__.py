@@ -68,12 +68,23 @@ __all__ = ["simulate", "SCENARIOS", "ScenarioOptions", "load_truth", "Truth", "s
 
 
 def simulate(scenario: str, out_dir: str | Path, seed: int = 0, plot=None, steps=None, grow_years=None,
-             mortality=None, ingrowth=None, station_shift_m=None, **options) -> dict:
+             mortality=None, ingrowth=None, station_shift_m=None, randomize: bool = False, **options) -> dict:
     """Simulate ``scenario`` into ``out_dir`` (deterministic from ``seed``); returns the summary
     with ``paths`` (stations or the log, truth files), points per station or sweep and the run
     time. ``steps``: a ``progress.Steps`` that shows the progress. ``grow_years`` (TLS scenarios):
     two campaigns that many years apart (``mortality``, ``ingrowth``: fractions of the trees;
-    ``station_shift_m``; see :func:`.growth.run_tls_growth`)."""
+    ``station_shift_m``; see :func:`.growth.run_tls_growth`). ``randomize``: the sensor, mount,
+    timing and stand options drawn for the seed (:mod:`.randomize`; ``options`` override the
+    draw), written to ``truth_draw.json``."""
+    if randomize:
+        from .randomize import draw_options, write_draw
+        drawn = draw_options(scenario, seed)
+        summary = simulate(scenario, out_dir, seed=seed, plot=plot, steps=steps, grow_years=grow_years,
+                           mortality=mortality, ingrowth=ingrowth, station_shift_m=station_shift_m,
+                           **{**drawn, **options})
+        summary.setdefault("paths", {})["truth_draw"] = str(write_draw(out_dir, scenario, seed, drawn, options))
+        summary["draw"] = {**drawn, **{k: v for k, v in options.items() if k in drawn}}
+        return summary
     growth = {k: v for k, v in (("mortality", mortality), ("ingrowth", ingrowth),
                                 ("station_shift_m", station_shift_m)) if v is not None}
     if grow_years is not None:
