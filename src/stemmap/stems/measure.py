@@ -47,7 +47,7 @@ from ..parallel import Background, map_items
 from ..sampling import spatial_seed
 from .axis import StemAxis, StemSlice, axis_frame, fit_axis
 from .crown import assign_crowns, axis_candidates, crown_base, _axis_distance
-from .section import (AROUND_M, AROUND_MIN_ARC_DEG, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
+from .section import (AROUND_M, OVAL_MIN_ARC_DEG, SECTION_M, SLICE_STEP_M, dbh_around_breast_height,
                       strong_returns)
 from .detect import StemCandidate, opaque_ransac, refine_circle
 from .reference import ReferenceDBH, auto_threshold, reference_dbh
@@ -418,18 +418,21 @@ def taper_slopes(measured: list[StemMeasurement], cfg: Config, span_m: float = 4
 
 
 MAX_SWELL = 0.15  # the stand's butt swell at breast height is taken as at most this (relative)
-MIN_SWELL_STEMS = 5  # stems seen all round at breast height that the stand's swell needs
+MIN_SWELL_STEMS = 5  # stems seen at breast height and above that the stand's swell needs
+SWELL_MIN_ARC_DEG = 120.0  # … over at least this arc (the same stations see the stem at both heights)
 
 
 def breast_height_swell(sm: "StemMeasurement", cfg: Config, near_m: float = 0.25) -> float | None:
-    """Step 3c'': how much wider (relative) a stem seen all round at breast height is there than
-    its tracked radii ``SECTION_M`` above carried down along its own taper predict — the butt
-    swell that the section above misses. Its median over the stand (``stand_figures``) says how
-    much wider a stem may be at breast height before undergrowth is the likelier cause, and
-    what the section above needs for a stem not seen all round. None where the stem was not
-    seen all round at breast height or not followed far enough up."""
+    """Step 3c'': how much wider (relative) a stem is at breast height than its tracked radii
+    ``SECTION_M`` above carried down along its own taper predict — the butt swell that the
+    section above misses. Its median over the stand (``stand_figures``) says how much wider a
+    stem may be at breast height before undergrowth is the likelier cause, and what the section
+    above needs for a stem not seen all round. The slices need not be seen all round: the same
+    stations see a stem at both heights, so an arc's bias cancels in the ratio. None where the
+    stem was seen over less than ``SWELL_MIN_ARC_DEG`` at breast height or not followed far
+    enough up."""
     hb = cfg.measure.breast_height_m
-    near = [q.r for q in sm.slices if abs(q.h - hb) <= near_m and q.arc_deg >= AROUND_MIN_ARC_DEG]
+    near = [q.r for q in sm.slices if abs(q.h - hb) <= near_m and q.arc_deg >= SWELL_MIN_ARC_DEG]
     up = [q for q in sm.slices if SECTION_M[0] <= q.h - hb <= SECTION_M[1]]
     own = [q for q in sm.slices if 0.0 <= q.h - hb <= 4.0]
     if len(near) < 2 or len(up) < 4 or len(own) < 8:
