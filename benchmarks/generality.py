@@ -45,7 +45,7 @@ TARGETS = {
                 ("found_near_pct", "min", 95.0), ("false_pct", "max", 3.0), ("position_rmse_m", "max", 0.10),
                 ("diameter_rmse_cm", "max", 2.0), ("diameter_bias_cm", "abs", 0.3), ("real_time_factor", "min", 10.0)],
     "tls": [("detection_pct", "min", 98.0), ("commission_pct", "max", 2.0), ("dbh_rmse_cm", "max", 1.0),
-            ("dbh_bias_cm", "abs", 0.3), ("registration_mm", "max", 10.0), ("registration_deg", "max", 0.1)],
+            ("dbh_bias_cm", "abs", 0.3), ("registration_mm", "max", 10.0), ("registration_deg", "max", 0.05)],
     "handheld-map": [("detection_pct", "min", 98.0), ("dbh_rmse_cm", "max", 0.7), ("dbh_mae_cm", "max", 0.45),
                      ("dbh_bias_cm", "abs", 0.3)],
     "handheld-raw": [("ate_cm", "max", 5.0), ("detection_pct", "min", 98.0), ("dbh_rmse_cm", "max", 1.0),
