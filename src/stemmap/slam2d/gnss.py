@@ -36,6 +36,7 @@ from scipy.ndimage import median_filter
 from ..errors import StemmapError
 from ..geometry.rigid import apply, kabsch, se2
 from ..io.log2d import Fix
+from .timing import correlation_time
 
 RAYLEIGH_MEDIAN = float(np.sqrt(2 * np.log(2)))  # median |z| of a standard 2D normal
 
@@ -271,22 +272,7 @@ def _covariance(p: np.ndarray, r: np.ndarray, w: np.ndarray, t: np.ndarray, T: n
     H = np.einsum("n,nij,nik->jk", w, J, J)
     dof = max(2 * len(p) - 3, 1)
     s2 = float(w @ (r ** 2).sum(axis=1)) / dof
-    return s2 * np.linalg.inv(H) * _correlation_time(r[np.argsort(t)]), c
-
-
-def _correlation_time(r: np.ndarray) -> float:
-    """1 + 2·Σ ρ_k, the sum of the residuals' autocorrelation up to its first negative lag
-    (Geyer's initial positive sequence): how many fixes count as one independent one."""
-    n = len(r)
-    if n < 4:
-        return 1.0
-    x = r - r.mean(axis=0)
-    f = np.fft.rfft(x, 2 * n, axis=0)
-    acf = np.fft.irfft((f * f.conj()).real.sum(axis=1), 2 * n)[: n // 2]
-    rho = acf[1:] / acf[0]
-    stop = np.flatnonzero(rho <= 0)
-    rho = rho[: stop[0]] if len(stop) else rho
-    return float(max(1.0, 1.0 + 2.0 * rho.sum()))
+    return s2 * np.linalg.inv(H) * correlation_time(r[np.argsort(t)]), c
 
 
 def align_path(t_pose: np.ndarray, xy_local: np.ndarray, fixes: Sequence[Fix],
@@ -368,7 +354,7 @@ def _latency_step(r: np.ndarray, g: np.ndarray, w: np.ndarray, t: np.ndarray, pa
         return 0.0, np.inf
     d = float(w @ (a * b).sum(axis=1)) / info
     z = w * ((a - d * b) * b).sum(axis=1)
-    sd = np.sqrt(float(z @ z) * _correlation_time(z[w > 0, None])) / info
+    sd = np.sqrt(float(z @ z) * correlation_time(z[w > 0, None])) / info
     return d, sd
 
 

@@ -28,14 +28,18 @@ class OffsetEstimate:
     n_steps: int = 0     # odometry steps used
 
 
-def _acf_time(x: np.ndarray) -> float:
-    """1 + 2·Σ ρ_k up to the first negative lag: how many samples count as one independent one."""
+def correlation_time(r: np.ndarray) -> float:
+    """1 + 2·Σ ρ_k, the sum of the residuals' autocorrelation up to its first negative lag
+    (Geyer's initial positive sequence): how many samples count as one independent one.
+    ``r`` (n,) or (n, k): the autocorrelations of the k columns are summed."""
+    x = np.asarray(r, float)
+    x = x.reshape(len(x), -1)
     n = len(x)
     if n < 4:
         return 1.0
-    x = x - x.mean()
-    f = np.fft.rfft(x, 2 * n)
-    acf = np.fft.irfft((f * f.conj()).real, 2 * n)[: n // 2]
+    x = x - x.mean(axis=0)
+    f = np.fft.rfft(x, 2 * n, axis=0)
+    acf = np.fft.irfft((f * f.conj()).real.sum(axis=1), 2 * n)[: n // 2]
     if not acf[0] > 0:
         return 1.0
     rho = acf[1:] / acf[0]
@@ -99,7 +103,7 @@ def imu_time_offset(t_gyro: np.ndarray, w_gyro: np.ndarray, t0: np.ndarray, t1: 
         return OffsetEstimate(None, None, f"the yaw rate hardly changes (RMS {accel:.3f} rad/s²): "
                                           "too little turning to tell the IMU's offset", n)
     s2 = float(r @ r) / max(n - 2, 1)
-    sd = float(np.sqrt(s2 / info * _acf_time(r * J)))
+    sd = float(np.sqrt(s2 / info * correlation_time(r * J)))
     if abs(d) >= max_offset_s - resolution_s:
         return OffsetEstimate(None, sd, f"the best offset lies at the edge of ±{max_offset_s} s", n)
     if sd > max_sd_s:
