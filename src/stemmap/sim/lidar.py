@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import StemmapError
-from .velodyne import VLP16, check_spinning
+from .velodyne import VLP16, Spinning
 
 SENSORS: dict[str, dict] = {
     "vlp16": dict(columns=1800, max_range_m=100.0, noise_m=0.015, divergence_mrad=3.0),
@@ -43,7 +43,7 @@ SENSORS: dict[str, dict] = {
 
 
 @dataclass
-class Ouster:
+class Ouster(Spinning):
     """Settings of an Ouster OS model (:data:`SENSORS` gives the models' values); units in the
     names. ``azimuth_step_deg`` sets the columns (360 / step; the real sensor: 512, 1024, 2048)."""
     model: str = "os0-64"
@@ -64,17 +64,8 @@ class Ouster:
     stagger_deg: tuple = (4.2, 1.4, -1.4, -4.2)  # beam azimuth offsets, repeating by ring, degrees
 
     def __post_init__(self):
-        check_spinning(self)
+        super().__post_init__()
         self.stagger_deg = tuple(float(v) for v in self.stagger_deg)
-
-    @property
-    def n_firings(self) -> int:
-        """Columns per revolution."""
-        return int(round(360.0 / self.azimuth_step_deg))
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
 
     @property
     def elevation_deg(self) -> np.ndarray:

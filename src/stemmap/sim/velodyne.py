@@ -45,20 +45,32 @@ LASER_OF_RING = np.argsort(RING_OF_LASER)
 FIRING_DT_S = 2.304e-6  # between two lasers of one firing
 
 
-def check_spinning(sensor) -> None:
-    """The options every spinning lidar of the simulator shares, validated."""
-    if not 0.05 <= sensor.azimuth_step_deg <= 5:
-        raise StemmapError("azimuth_step_deg must be within 0.05–5 degrees")
-    if not 1 <= sensor.rate_hz <= 30:
-        raise StemmapError("rate_hz must be within 1–30 Hz")
-    if sensor.max_range_m <= sensor.min_range_m:
-        raise StemmapError("max_range_m must exceed min_range_m")
-    if sensor.noise_m < 0 or sensor.divergence_mrad < 0:
-        raise StemmapError("noise_m and divergence_mrad must be >= 0")
+class Spinning:
+    """What every spinning lidar of the simulator shares: its options validated, the firings
+    (columns) per revolution and the revolution's period."""
+
+    def __post_init__(self):
+        if not 0.05 <= self.azimuth_step_deg <= 5:
+            raise StemmapError("azimuth_step_deg must be within 0.05–5 degrees")
+        if not 1 <= self.rate_hz <= 30:
+            raise StemmapError("rate_hz must be within 1–30 Hz")
+        if self.max_range_m <= self.min_range_m:
+            raise StemmapError("max_range_m must exceed min_range_m")
+        if self.noise_m < 0 or self.divergence_mrad < 0:
+            raise StemmapError("noise_m and divergence_mrad must be >= 0")
+
+    @property
+    def n_firings(self) -> int:
+        """Firings (columns) per revolution."""
+        return int(round(360.0 / self.azimuth_step_deg))
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
 
 
 @dataclass
-class VLP16:
+class VLP16(Spinning):
     """Settings of the VLP-16 model; every field has a default and a unit. The scan pattern is
     the sensor's (``pattern``, ``emission_order``): :func:`sweep` casts any sensor that has them
     (:mod:`.lidar`'s Ouster too)."""
@@ -76,17 +88,6 @@ class VLP16:
     min_fraction: float = 0.2        # weakest footprint share that still gives a return
     block_deg: float = 10.0          # azimuth block cast from one pose, degrees
     start_azimuth_deg: float = 180.0  # azimuth of a sweep's first firing (sensor frame), degrees
-
-    def __post_init__(self):
-        check_spinning(self)
-
-    @property
-    def n_firings(self) -> int:
-        return int(round(360.0 / self.azimuth_step_deg))
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
 
     def pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One sweep: beam directions (n_firings, 16, 3) in the sensor frame and their times (s
