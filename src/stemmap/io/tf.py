@@ -136,6 +136,12 @@ class Frames:
             return None, "none"
         return self.lookup(target, source), self.origin_of(target, source)
 
+    def rotation(self, target: str | None, source: str | None) -> tuple[np.ndarray, str]:
+        """R target ← source (3×3) of ``mount`` and its origin; the identity and "none" when the
+        log does not say (the sensor taken as aligned)."""
+        M, src = self.mount(target, source)
+        return (np.eye(3), "none") if M is None else (M[:3, :3].copy(), src)
+
 
 def frames_from_reader(reader, path: Path) -> Frames:
     """The frame tree of an open rosbags ``AnyReader``: /tf_static, then /tf's median samples."""

@@ -23,8 +23,7 @@ def mount_rotation(log) -> tuple[np.ndarray, str]:
     frames, ids = getattr(log, "frames", None), getattr(log, "frame_ids", None) or {}
     if frames is None:
         return np.eye(3), "none"
-    M, src = frames.mount(ids.get("cloud"), ids.get("imu"))
-    return (np.eye(3), "none") if M is None else (M[:3, :3].copy(), src)
+    return frames.rotation(ids.get("cloud"), ids.get("imu"))
 
 
 def rotated(samples: ImuSamples, R: np.ndarray) -> ImuSamples:

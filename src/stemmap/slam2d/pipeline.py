@@ -527,14 +527,13 @@ def mounts(source, s2: Slam2DConfig) -> dict:
     frames, ids = getattr(source, "frames", None), getattr(source, "frame_ids", None) or {}
     laser = ids.get("scan")
     ant, ant_src = frames.mount(laser, ids.get("fix")) if frames is not None else (None, "none")
-    imu, imu_src = frames.mount(laser, ids.get("imu")) if frames is not None else (None, "none")
+    R, imu_src = frames.rotation(laser, ids.get("imu")) if frames is not None else (np.eye(3), "none")
     if s2.gnss_lever_arm_m is not None:
         lever, lever_src = np.asarray(s2.gnss_lever_arm_m, float), "config"
     elif ant is not None:
         lever, lever_src = ant[:3, 3].copy(), ant_src
     else:
         lever, lever_src = np.zeros(2), "none"
-    R = imu[:3, :3] if imu is not None else np.eye(3)
     return {"lever_arm_m": lever, "lever_arm_source": lever_src,
             "antenna_in_laser_m": None if ant is None else ant[:3, 3], "imu_rotation": R,
             "imu_rotation_source": imu_src, "frame_ids": dict(ids),
